@@ -1,0 +1,80 @@
+"""Timing profile: shape preparation (cold / cached), ZoomOut 30->150, a whole match, peak memory."""
+from __future__ import annotations
+
+import os
+import shlex
+import statistics
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+from .. import fmaps
+from ..mesh import load_mesh
+from ..pipeline import MatchSettings, match
+from ..spectral import prepare_shape
+from .datasets import Dataset, make_pairs
+from .report import append_row, git_revision, machine_description, peak_rss_mb, today, write_json
+
+TIMING_TABLE = ("timings", "Timings per shape / pair",
+                ["dataset", "what", "median s", "max s", "n", "peak RSS MB", "date", "git", "machine", "command"])
+
+
+def profile_timings(data_dir: str, n_shapes: int = 5, docs: str | None = "docs",
+                    settings: MatchSettings | None = None) -> dict:
+    """Time the stages on the first ``n_shapes`` shapes of the dataset's protocol and record them."""
+    settings = settings or MatchSettings()
+    ds = Dataset.from_folder(data_dir)
+    _, pairs = make_pairs(ds)
+    names = []
+    for a, b in pairs:
+        for n in (a, b):
+            if n not in names:
+                names.append(n)
+    names = names[:max(n_shapes, 2)]
+    meshes = {n: load_mesh(ds.shapes[n]) for n in names}
+    cold, cached, shapes = [], [], {}
+    with tempfile.TemporaryDirectory() as cache:
+        for n in names:
+            t0 = time.perf_counter()
+            prepare_shape(*meshes[n], cache_dir=cache)  # cold: empty cache, computes and writes
+            cold.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            shapes[n] = prepare_shape(*meshes[n], cache_dir=cache)
+            cached.append(time.perf_counter() - t0)
+    zo, total = [], []
+    for a, b in zip(names[:-1], names[1:]):
+        S, T = shapes[a], shapes[b]
+        ops_s, ops_t = S.torch_ops(), T.torch_ops()
+        C0 = match(S, T, "ini-zoomout-resolvent", settings).fmap_init
+        import torch
+
+        t0 = time.perf_counter()
+        fmaps.zoomout(torch.as_tensor(C0), ops_s["evecs"], ops_t["evecs"], ops_t["mass"], settings.k_final,
+                      settings.zoomout_step)
+        zo.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        match(S, T, "ini-zoomout-resolvent", settings)
+        total.append(time.perf_counter() - t0)
+    rows = {
+        f"prepare shape k=200, cold (n~{shapes[names[0]].n_verts})": cold,
+        "prepare shape k=200, from cache": cached,
+        f"ZoomOut {settings.k_init}->{settings.k_final} step {settings.zoomout_step}": zo,
+        "ini-zoomout-resolvent match (bases cached)": total,
+    }
+    result = {"dataset": ds.name, "machine": machine_description(), "date": today(),
+              "git_rev": git_revision(os.path.dirname(os.path.abspath(__file__))), "peak_rss_mb": peak_rss_mb(),
+              "timings": {k: {"median": statistics.median(v), "max": max(v), "n": len(v)} for k, v in rows.items()}}
+    command = "diffumatch " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    for k, v in result["timings"].items():
+        print(f"{k}: median {v['median']:.3f} s, max {v['max']:.3f} s (n={v['n']})")
+    print(f"peak RSS {result['peak_rss_mb']:.0f} MB")
+    if docs:
+        md = os.path.join(docs, "BENCHMARKS.md")
+        for k, v in result["timings"].items():
+            append_row(md, TIMING_TABLE, [ds.name, k, f"{v['median']:.3f}", f"{v['max']:.3f}", v["n"],
+                                          f"{result['peak_rss_mb']:.0f}", result["date"], result["git_rev"],
+                                          result["machine"], f"`{command}`"])
+        write_json(os.path.join(docs, "bench", f"{ds.name}__timings.json"), result | {"command": command})
+    return result

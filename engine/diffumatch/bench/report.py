@@ -1,0 +1,123 @@
+"""Machine description, summary JSON, the BENCHMARKS.md table and PCK plots."""
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import os
+import platform
+import subprocess
+
+import numpy as np
+
+ACCURACY_TABLE = ("accuracy", "Matching accuracy (geodesic error x100)",
+                  ["dataset", "method", "protocol", "pairs", "mean error x100", "median s/pair",
+                   "peak RSS MB", "date", "git", "machine", "command"])
+
+
+def machine_description() -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for ln in fh:
+                if ln.startswith("model name"):
+                    cpu = ln.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    mem = ""
+    try:
+        with open("/proc/meminfo") as fh:
+            kb = int(fh.readline().split()[1])
+            mem = f", {kb / 2**20:.0f} GiB"
+    except (OSError, ValueError, IndexError):
+        pass
+    import torch
+
+    dev = "cpu"
+    if torch.cuda.is_available():
+        dev = torch.cuda.get_device_name(0)
+    return f"{cpu}, {os.cpu_count()} cores{mem}, {dev}, torch {torch.__version__}"
+
+
+def git_revision(cwd: str | None = None) -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=cwd, capture_output=True,
+                             text=True, timeout=10)
+        rev = out.stdout.strip() or "unknown"
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=cwd,
+                               capture_output=True, text=True, timeout=10).stdout.strip()
+        return rev + ("+dirty" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def today() -> str:
+    return _dt.datetime.now().strftime("%Y-%m-%d %H:%M")
+
+
+def peak_rss_mb() -> float:
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def append_row(md_path: str, table: tuple, cells: list) -> None:
+    """Append a row to a managed table of BENCHMARKS.md, creating file and table as needed.
+
+    Args:
+        table: (id, section title, column names); rows live between
+            ``<!-- bench:<id>:start -->`` and ``<!-- bench:<id>:end -->`` markers.
+    """
+    table_id, title, columns = table
+    start, end = f"<!-- bench:{table_id}:start -->", f"<!-- bench:{table_id}:end -->"
+    text = ""
+    if os.path.exists(md_path):
+        with open(md_path) as fh:
+            text = fh.read()
+    if start not in text:
+        header = "| " + " | ".join(columns) + " |\n|" + "---|" * len(columns) + "\n"
+        text = (text or "# Benchmarks\n").rstrip("\n") + f"\n\n## {title}\n\n{start}\n{header}{end}\n"
+    head, tail = text.split(end, 1)
+    text = head + "| " + " | ".join(str(c) for c in cells) + " |\n" + end + tail
+    os.makedirs(os.path.dirname(os.path.abspath(md_path)), exist_ok=True)
+    with open(md_path, "w") as fh:
+        fh.write(text)
+
+
+def append_accuracy_row(md_path: str, summary: dict, command: str) -> None:
+    """One row of the accuracy table for a ``bench`` summary."""
+    append_row(md_path, ACCURACY_TABLE, [
+        summary["dataset"], summary["method"], summary["protocol"], summary["n_pairs"],
+        f"{summary['mean_error_x100']:.2f}", f"{summary['median_seconds_per_pair']:.2f}",
+        f"{summary.get('peak_rss_mb', float('nan')):.0f}", summary["date"], summary["git_rev"],
+        summary["machine"], f"`{command}`"])
+
+
+def write_json(path: str, obj) -> None:
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with open(path, "w") as fh:
+        json.dump(obj, fh, indent=2)
+        fh.write("\n")
+
+
+def plot_pck(path: str, curves: dict, thresholds: np.ndarray, title: str) -> None:
+    """Save a PCK plot: ``curves`` maps a label to fractions at ``thresholds``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 4), dpi=120)
+    for label, fr in curves.items():
+        ax.plot(thresholds, fr, label=label)
+    ax.set_xlabel("geodesic error / sqrt(area)")
+    ax.set_ylabel("fraction of landmarks")
+    ax.set_ylim(0, 1)
+    ax.set_xlim(thresholds[0], thresholds[-1])
+    ax.grid(alpha=0.3)
+    ax.set_title(title)
+    ax.legend(loc="lower right")
+    fig.tight_layout()
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)

@@ -1,0 +1,89 @@
+"""Run a method over a dataset's pairs and score it per the protocol."""
+from __future__ import annotations
+
+import json
+import os
+import statistics
+import time
+
+import numpy as np
+
+from ..pipeline import MatchSettings, match, p2p_on_input_meshes
+from ..spectral import prepare_file
+from .datasets import Dataset, make_pairs
+from .geodesic import geodesic_errors, geodesic_table, pck_curve
+from .report import git_revision, machine_description, peak_rss_mb, plot_pck, today, write_json
+
+PCK_THRESHOLDS = np.linspace(0.0, 0.25, 101)
+
+
+def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None = None,
+                  limit: int | None = None, settings: MatchSettings | None = None,
+                  cache_dir: str | None = None, resume: bool = False, show_progress: bool = True) -> dict:
+    """Match every pair, write ``out_dir/pairs.jsonl``, ``summary.json`` and ``pck.png``.
+
+    ``seconds`` per pair is the matching time with both shapes already prepared
+    (bases come from the cache after a shape's first use; preparation is timed separately).
+    """
+    from tqdm import tqdm
+
+    ds = Dataset.from_folder(data_dir)
+    protocol_name, pairs = make_pairs(ds, protocol)
+    if limit:
+        pairs = pairs[:limit]
+    settings = settings or MatchSettings()
+    os.makedirs(out_dir, exist_ok=True)
+    jsonl = os.path.join(out_dir, "pairs.jsonl")
+    done = {}
+    if resume and os.path.exists(jsonl):
+        with open(jsonl) as fh:
+            for ln in fh:
+                rec = json.loads(ln)
+                done[(rec["source"], rec["target"])] = rec
+    shapes, prep_seconds = {}, {}
+
+    def shape(name):
+        if name not in shapes:
+            t0 = time.perf_counter()
+            shapes[name] = prepare_file(ds.shapes[name], cache_dir=cache_dir)
+            prep_seconds[name] = time.perf_counter() - t0
+        return shapes[name]
+
+    records, all_errors = [], []
+    mode = "a" if resume else "w"
+    with open(jsonl, mode) as out:
+        for src, tgt in tqdm(pairs, desc=f"{ds.name} {method}", disable=not show_progress, unit="pair"):
+            if (src, tgt) in done:
+                rec = done[(src, tgt)]
+                records.append(rec)
+                continue
+            S, T = shape(src), shape(tgt)
+            t0 = time.perf_counter()
+            corr = match(S, T, method, settings)
+            seconds = time.perf_counter() - t0
+            p2p = p2p_on_input_meshes(corr, S, T)
+            vts_s, vts_t = ds.vts(src), ds.vts(tgt)
+            errs = geodesic_errors(p2p, vts_s, vts_t, geodesic_table(ds.shapes[src], vts_s, cache_dir))
+            rec = {"source": src, "target": tgt, "error_x100": float(errs.mean() * 100), "seconds": seconds,
+                   "timings": {k: round(v, 4) for k, v in corr.timings.items()},
+                   "pck": pck_curve(errs, PCK_THRESHOLDS).round(4).tolist()}
+            out.write(json.dumps(rec) + "\n")
+            out.flush()
+            records.append(rec)
+    errors = [r["error_x100"] for r in records]
+    pck = np.mean([r["pck"] for r in records], axis=0) if records else np.zeros_like(PCK_THRESHOLDS)
+    summary = {
+        "dataset": ds.name, "method": method, "protocol": protocol_name, "n_pairs": len(records),
+        "limit": limit, "mean_error_x100": float(np.mean(errors)) if errors else float("nan"),
+        "median_error_x100": float(np.median(errors)) if errors else float("nan"),
+        "median_seconds_per_pair": float(statistics.median(r["seconds"] for r in records)) if records else 0.0,
+        "median_prepare_seconds": float(statistics.median(prep_seconds.values())) if prep_seconds else 0.0,
+        "peak_rss_mb": peak_rss_mb(), "machine": machine_description(), "date": today(),
+        "git_rev": git_revision(os.path.dirname(os.path.abspath(__file__))),
+        "settings": settings.__dict__, "pck_thresholds": PCK_THRESHOLDS.round(5).tolist(),
+        "pck": pck.round(4).tolist(),
+    }
+    write_json(os.path.join(out_dir, "summary.json"), summary)
+    plot_pck(os.path.join(out_dir, "pck.png"), {f"{method} ({summary['mean_error_x100']:.2f})": pck},
+             PCK_THRESHOLDS, f"{ds.name}: {len(records)} pairs")
+    return summary

@@ -1,0 +1,155 @@
+"""The ``diffumatch`` command: ``match``, ``bench``, ``profile``, ``demo-meshes``."""
+from __future__ import annotations
+
+import argparse
+import os
+import shlex
+import sys
+import time
+
+import numpy as np
+
+
+def _settings(args):
+    from .pipeline import MatchSettings
+
+    s = MatchSettings(seed=args.seed, device=args.device)
+    if getattr(args, "zoomout_step", None):
+        s.zoomout_step = args.zoomout_step
+    if getattr(args, "lam", None) is not None:
+        s.lam_laplacian = s.lam_resolvent = args.lam
+    return s
+
+
+def cmd_match(args) -> int:
+    from tqdm import tqdm
+
+    from .mesh import load_mesh
+    from .pipeline import match, p2p_on_input_meshes
+    from .spectral import prepare_shape
+
+    t0 = time.perf_counter()
+    shapes = []
+    for path in (args.source, args.target):
+        verts, faces = load_mesh(path)
+        shapes.append((verts, prepare_shape(verts, faces, name=os.path.basename(path), cache_dir=args.cache)))
+    (_, src), (tgt_verts, tgt) = shapes
+    t_prep = time.perf_counter() - t0
+    bar = tqdm(total=100, desc="matching", unit="%", disable=args.quiet)
+
+    def progress(stage, frac):
+        bar.set_postfix_str(stage)
+        bar.update(int(round(frac * 100)) - bar.n)
+
+    corr = match(src, tgt, args.mode, _settings(args), progress=progress)
+    bar.close()
+    p2p = p2p_on_input_meshes(corr, src, tgt, tgt_verts)
+    np.savez(args.output, p2p=p2p.astype(np.int64), fmap=corr.fmap, fmap_init=corr.fmap_init,
+             method=np.array(corr.method))
+    total = time.perf_counter() - t0
+    print(f"{corr.method}: {src.name} ({src.n_verts} verts) -> {tgt.name} ({tgt.n_verts} verts)")
+    print(f"  wrote {args.output}: p2p {p2p.shape} (target -> source), fmap {corr.fmap.shape}")
+    used = np.unique(p2p).size
+    print(f"  source vertices hit: {used} ({100 * used / src.n_verts:.1f}%)")
+    print(f"  time: prepare {t_prep:.2f}s, match {corr.timings['total']:.2f}s, total {total:.2f}s")
+    return 0
+
+
+def cmd_bench(args) -> int:
+    from .bench.report import append_accuracy_row, write_json
+    from .bench.run import run_benchmark
+
+    ds_name = os.path.basename(os.path.abspath(args.data).rstrip("/"))
+    suffix = f"-limit{args.limit}" if args.limit else ""
+    out = args.out or os.path.join("bench_out", f"{ds_name}__{args.method}{suffix}")
+    summary = run_benchmark(args.data, args.method, out, protocol=args.pairs, limit=args.limit,
+                            settings=_settings(args), cache_dir=args.cache, resume=args.resume,
+                            show_progress=not args.quiet)
+    summary["command"] = "diffumatch " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    write_json(os.path.join(out, "summary.json"), summary)
+    print(f"{summary['dataset']} {summary['method']} ({summary['protocol']}, {summary['n_pairs']} pairs): "
+          f"mean error x100 = {summary['mean_error_x100']:.2f}, median {summary['median_seconds_per_pair']:.2f} s/pair")
+    if args.docs:
+        append_accuracy_row(os.path.join(args.docs, "BENCHMARKS.md"), summary, summary["command"])
+        write_json(os.path.join(args.docs, "bench", f"{summary['dataset']}__{args.method}{suffix}.json"),
+                   {k: v for k, v in summary.items() if k not in ("pck",)} | {"pck": summary["pck"]})
+        print(f"  recorded in {os.path.join(args.docs, 'BENCHMARKS.md')}")
+    return 0
+
+
+def cmd_profile(args) -> int:
+    from .bench.profile import profile_timings
+
+    profile_timings(args.data, n_shapes=args.shapes, docs=args.docs, settings=_settings(args))
+    return 0
+
+
+def cmd_demo_meshes(args) -> int:
+    from .demo import write_demo_pair
+
+    src, tgt = write_demo_pair(args.out_dir)
+    print(src)
+    print(tgt)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from .pipeline import METHODS, MODE_ALIASES
+
+    p = argparse.ArgumentParser(prog="diffumatch", description="Zero-shot dense shape correspondence.")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    def common(sp):
+        sp.add_argument("--seed", type=int, default=0, help="seed of the random feature extractor")
+        sp.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
+        sp.add_argument("--cache", default=None, help="cache folder (default $DIFFUMATCH_CACHE or ~/.cache/diffumatch)")
+        sp.add_argument("--zoomout-step", type=int, default=None, help="ZoomOut basis increment")
+        sp.add_argument("--lam", type=float, default=None, help="mask weight lambda (overrides the method default)")
+        sp.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+
+    modes = sorted(set(METHODS) | set(MODE_ALIASES))
+    m = sub.add_parser("match", help="match two mesh files")
+    m.add_argument("source")
+    m.add_argument("target")
+    m.add_argument("-o", "--output", required=True, help="output .npz (p2p: target -> source, fmap)")
+    m.add_argument("--mode", default="resolvent", choices=modes)
+    common(m)
+    m.set_defaults(func=cmd_match)
+
+    b = sub.add_parser("bench", help="benchmark a method on a dataset folder")
+    b.add_argument("--data", required=True, help="folder in the shared-data layout (shapes/, correspondences/)")
+    b.add_argument("--method", required=True, choices=list(METHODS))
+    b.add_argument("--pairs", default=None, help="unordered | within-class | FILE of 'source target' lines")
+    b.add_argument("--limit", type=int, default=None, help="first N pairs in protocol order")
+    b.add_argument("--out", default=None, help="output folder (pairs.jsonl, summary.json, pck.png)")
+    b.add_argument("--docs", default="docs", help="folder of BENCHMARKS.md and bench/*.json ('' to skip)")
+    b.add_argument("--resume", action="store_true", help="skip pairs already in OUT/pairs.jsonl")
+    common(b)
+    b.set_defaults(func=cmd_bench)
+
+    pr = sub.add_parser("profile", help="time shape preparation, ZoomOut and a match; record in BENCHMARKS.md")
+    pr.add_argument("--data", required=True)
+    pr.add_argument("--shapes", type=int, default=5)
+    pr.add_argument("--docs", default="docs")
+    common(pr)
+    pr.set_defaults(func=cmd_profile)
+
+    d = sub.add_parser("demo-meshes", help="write the generated, licence-free demo pair as OFF files")
+    d.add_argument("out_dir")
+    d.set_defaults(func=cmd_demo_meshes)
+    return p
+
+
+def main(argv=None) -> int:
+    from .mesh import MeshError
+
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (MeshError, FileNotFoundError, KeyError, ValueError) as exc:
+        print(f"diffumatch: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,197 @@
+"""``match()``: the one entry point from two prepared shapes to a correspondence.
+
+Methods (also the ``bench`` method names):
+
+* ``spatial-nearest``: nearest vertex in 3D after centring / unit-area scaling
+  (a harness sanity check, see the data README).
+* ``ini-zoomout-laplacian`` / ``ini-zoomout-resolvent``: the paper's axiomatic
+  rows: a randomly initialised DiffusionNet on XYZ gives descriptors, a 30x30
+  mask-regularised solve gives the initial map, ZoomOut refines it to 150.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+import torch
+
+from . import fmaps
+from .diffusionnet import seeded_diffusionnet
+from .spectral import PreparedShape
+
+
+class Cancelled(RuntimeError):
+    """Raised inside ``match`` when the cancel callback asks to stop."""
+
+
+ProgressFn = Callable[[str, float], None]
+
+
+@dataclass
+class MatchSettings:
+    """Knobs of the spectral pipelines (defaults follow the paper unless noted)."""
+
+    k_init: int = 30           # size of the solved map
+    k_final: int = 150         # ZoomOut target size
+    zoomout_step: int = 5      # basis increment per ZoomOut iteration (see docs/BENCHMARKS.md)
+    lam_laplacian: float = 1e-3
+    lam_resolvent: float = 100.0
+    resolvent_gamma: float = 0.5
+    net_width: int = 128
+    net_blocks: int = 4
+    net_out: int = 128
+    net_k_eig: int = 128
+    seed: int = 0
+    device: str = "cpu"
+
+
+@dataclass
+class Correspondence:
+    """A dense map between two prepared shapes (indices are clean-mesh vertices).
+
+    Attributes:
+        p2p: (n_T,) int64 target vertex -> source vertex.
+        fmap: (k, k) float32 final functional map (source -> target coefficients), or empty.
+        fmap_init: (k_init, k_init) map before refinement, or empty.
+        method: name of the method that produced it.
+        timings: seconds per stage.
+    """
+
+    p2p: np.ndarray
+    fmap: np.ndarray
+    fmap_init: np.ndarray
+    method: str
+    timings: dict = field(default_factory=dict)
+
+
+def _descriptors(shape: PreparedShape, net, device) -> torch.Tensor:
+    ops = shape.torch_ops(device)
+    with torch.no_grad():
+        return net(ops["verts"], ops)
+
+
+def _check_cancel(should_cancel):
+    if should_cancel is not None and should_cancel():
+        raise Cancelled("matching was cancelled")
+
+
+def spatial_nearest(source: PreparedShape, target: PreparedShape) -> np.ndarray:
+    """(n_T,) nearest source vertex in 3D for each target vertex (normalised coordinates)."""
+    from scipy.spatial import cKDTree
+
+    return cKDTree(source.verts).query(target.verts, workers=-1)[1].astype(np.int64)
+
+
+def _axiomatic_mask(kind: str, source: PreparedShape, target: PreparedShape, s: MatchSettings, device):
+    k = s.k_init
+    ev_s = torch.as_tensor(source.evals[:k], dtype=torch.float32, device=device)
+    ev_t = torch.as_tensor(target.evals[:k], dtype=torch.float32, device=device)
+    if kind == "laplacian":
+        return fmaps.laplacian_mask(ev_s, ev_t), s.lam_laplacian
+    if kind == "resolvent":
+        return fmaps.resolvent_mask(ev_s, ev_t, s.resolvent_gamma), s.lam_resolvent
+    raise ValueError(kind)
+
+
+def ini_zoomout(source: PreparedShape, target: PreparedShape, mask_kind: str, settings: MatchSettings,
+                progress: ProgressFn | None = None, should_cancel=None) -> Correspondence:
+    """Random-weight DiffusionNet descriptors -> masked 30x30 solve -> ZoomOut -> point map."""
+    s, dev = settings, settings.device
+    timings = {}
+    t0 = time.perf_counter()
+    net = seeded_diffusionnet(s.seed, in_channels=3, out_channels=s.net_out, width=s.net_width,
+                              n_blocks=s.net_blocks, k_eig=s.net_k_eig).to(dev).eval()
+    feats_s = _descriptors(source, net, dev)
+    feats_t = _descriptors(target, net, dev)
+    timings["descriptors"] = time.perf_counter() - t0
+    _check_cancel(should_cancel)
+    if progress:
+        progress("descriptors", 0.2)
+
+    t0 = time.perf_counter()
+    ops_s, ops_t = source.torch_ops(dev), target.torch_ops(dev)
+    k = s.k_init
+    A_s = fmaps.spectral_coefficients(ops_s["evecs"][:, :k], ops_s["mass"], feats_s)
+    A_t = fmaps.spectral_coefficients(ops_t["evecs"][:, :k], ops_t["mass"], feats_t)
+    mask, lam = _axiomatic_mask(mask_kind, source, target, s, dev)
+    C_init = fmaps.solve_masked_fmap(A_s, A_t, mask, lam)
+    timings["solve"] = time.perf_counter() - t0
+    _check_cancel(should_cancel)
+
+    t0 = time.perf_counter()
+
+    def zo_progress(i, n):
+        _check_cancel(should_cancel)
+        if progress:
+            progress("zoomout", 0.2 + 0.8 * i / n)
+
+    C, p2p = fmaps.zoomout(C_init, ops_s["evecs"], ops_t["evecs"], ops_t["mass"], s.k_final,
+                           s.zoomout_step, progress=zo_progress)
+    timings["zoomout"] = time.perf_counter() - t0
+    return Correspondence(p2p.cpu().numpy().astype(np.int64), C.cpu().numpy(), C_init.cpu().numpy(),
+                          f"ini-zoomout-{mask_kind}", timings)
+
+
+METHODS = ("spatial-nearest", "ini-zoomout-laplacian", "ini-zoomout-resolvent")
+MODE_ALIASES = {"laplacian": "ini-zoomout-laplacian", "resolvent": "ini-zoomout-resolvent"}
+
+
+def match(source: PreparedShape, target: PreparedShape, method: str = "ini-zoomout-resolvent",
+          settings: MatchSettings | None = None, progress: ProgressFn | None = None,
+          should_cancel: Callable[[], bool] | None = None) -> Correspondence:
+    """Compute a dense correspondence from ``source`` to ``target``.
+
+    Args:
+        method: one of :data:`METHODS` (or a :data:`MODE_ALIASES` key).
+        progress: optional ``progress(stage, fraction)``.
+        should_cancel: optional callable polled between stages / iterations;
+            returning True raises :class:`Cancelled`.
+    Returns:
+        :class:`Correspondence` with ``p2p`` target -> source on clean vertices.
+    """
+    settings = settings or MatchSettings()
+    method = MODE_ALIASES.get(method, method)
+    t0 = time.perf_counter()
+    if method == "spatial-nearest":
+        p2p = spatial_nearest(source, target)
+        out = Correspondence(p2p, np.zeros((0, 0), np.float32), np.zeros((0, 0), np.float32), method)
+    elif method.startswith("ini-zoomout-"):
+        kind = method[len("ini-zoomout-"):]
+        if kind not in ("laplacian", "resolvent"):
+            raise ValueError(f"unknown method '{method}'; choose from {', '.join(METHODS)}")
+        out = ini_zoomout(source, target, kind, settings, progress, should_cancel)
+    else:
+        raise ValueError(f"unknown method '{method}'; choose from {', '.join(METHODS)}")
+    out.timings["total"] = time.perf_counter() - t0
+    if progress:
+        progress("done", 1.0)
+    return out
+
+
+def p2p_on_input_meshes(corr: Correspondence, source: PreparedShape, target: PreparedShape,
+                        target_input_verts: np.ndarray | None = None) -> np.ndarray:
+    """Express ``corr.p2p`` on the caller's (uncleaned) vertex indexing.
+
+    Args:
+        target_input_verts: (n_T_input, 3) the caller's target coordinates; needed
+            only when cleaning dropped unreferenced target vertices, which then take
+            the match of the nearest kept vertex.
+    Returns:
+        (n_T_input,) int64: input target vertex -> input source vertex.
+    """
+    vmap = target.mesh.vertex_map
+    kept = vmap >= 0
+    out = np.empty(vmap.shape[0], dtype=np.int64)
+    out[kept] = source.mesh.input_index[corr.p2p[vmap[kept]]]
+    if not kept.all():
+        from scipy.spatial import cKDTree
+
+        if target_input_verts is None:
+            raise ValueError("target has unreferenced vertices: pass target_input_verts to place them")
+        pts = np.asarray(target_input_verts, dtype=np.float64)
+        kept_idx = np.flatnonzero(kept)
+        nearest = cKDTree(pts[kept_idx]).query(pts[~kept])[1]
+        out[~kept] = out[kept_idx[nearest]]
+    return out

@@ -1,0 +1,144 @@
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from conftest import data_dir, permuted
+from diffumatch import Cancelled, MatchSettings, match, p2p_on_input_meshes, prepare_shape
+from diffumatch.bench.geodesic import geodesic_errors, geodesic_table
+from diffumatch.mesh import save_off
+
+
+@pytest.mark.parametrize("method", ["ini-zoomout-resolvent", "ini-zoomout-laplacian"])
+def test_axiomatic_pipeline_recovers_permutation(creature, method):
+    v, f = creature
+    vp, fp, perm = permuted(v, f, seed=1)
+    src, tgt = prepare_shape(v, f), prepare_shape(vp, fp)
+    corr = match(src, tgt, method, MatchSettings(k_final=60, zoomout_step=2))
+    assert corr.p2p.dtype == np.int64 and corr.p2p.shape == (len(vp),)
+    assert (corr.p2p == perm).mean() > 0.99
+    assert corr.fmap.shape == (60, 60) and corr.fmap_init.shape == (30, 30)
+
+
+def test_fixed_seed_reproduces_map(small_creature):
+    from diffumatch.demo import bend
+
+    v, f = small_creature
+    src, tgt = prepare_shape(v, f), prepare_shape(bend(v), f)
+    a = match(src, tgt, "ini-zoomout-resolvent", MatchSettings(seed=3, k_final=50))
+    b = match(src, tgt, "ini-zoomout-resolvent", MatchSettings(seed=3, k_final=50))
+    assert np.array_equal(a.p2p, b.p2p) and np.array_equal(a.fmap, b.fmap)
+
+
+def test_cancel_and_progress(small_creature):
+    s = prepare_shape(*small_creature)
+    seen = []
+    match(s, s, "ini-zoomout-resolvent", MatchSettings(k_final=40), progress=lambda st, fr: seen.append(fr))
+    assert seen[-1] == 1.0 and all(b >= a for a, b in zip(seen, seen[1:]))
+    calls = []
+
+    def cancel():
+        calls.append(1)
+        return len(calls) > 2
+
+    with pytest.raises(Cancelled):
+        match(s, s, "ini-zoomout-resolvent", MatchSettings(k_final=60, zoomout_step=1), should_cancel=cancel)
+    assert len(calls) == 3  # stopped at the first poll that said so
+
+
+def test_p2p_on_input_meshes_handles_dropped_and_merged_vertices(small_creature):
+    v, f = small_creature
+    # target: extra unreferenced vertex and a duplicated vertex
+    vt = np.vstack([v, v[0] + 1e-3, v[1]])
+    ft = f.copy()
+    ft[ft == 1] = len(v) + 1  # use the duplicate of vertex 1 instead of vertex 1
+    src, tgt = prepare_shape(v, f), prepare_shape(vt, ft)
+    corr = match(src, tgt, "spatial-nearest")
+    out = p2p_on_input_meshes(corr, src, tgt, vt)
+    assert out.shape == (len(vt),)
+    assert out[len(v)] == out[0]  # the loose vertex borrows its nearest kept neighbour's match
+    with pytest.raises(ValueError, match="unreferenced"):
+        p2p_on_input_meshes(corr, src, tgt)
+
+
+def test_geodesic_error_of_ground_truth_is_zero(small_creature, tmp_path):
+    v, f = small_creature
+    path = tmp_path / "s.off"
+    save_off(path, v, f)
+    vts = np.arange(0, len(v), 3)
+    table = geodesic_table(str(path), vts)
+    errs = geodesic_errors(np.arange(len(v)), vts, vts, table)
+    assert np.allclose(errs, 0.0, atol=1e-7)
+    shifted = geodesic_errors(np.roll(np.arange(len(v)), 1), vts, vts, table)
+    assert shifted.mean() > 0.01
+
+
+def _write_dataset(root, shapes):
+    os.makedirs(root / "shapes")
+    os.makedirs(root / "correspondences")
+    for name, (v, f, vts) in shapes.items():
+        save_off(root / "shapes" / f"{name}.off", v, f)
+        np.savetxt(root / "correspondences" / f"{name}.vts", vts + 1, fmt="%d")
+
+
+def test_bench_cli_end_to_end(tmp_path, small_creature):
+    from diffumatch.demo import bend
+
+    v, f = small_creature
+    vp, fp, perm = permuted(bend(v), f, seed=2)
+    lm = np.arange(0, len(v), 5)
+    inv = np.argsort(perm)
+    _write_dataset(tmp_path / "TOY", {"toy0": (v, f, lm), "toy1": (bend(v), f, lm), "toy2": (vp, fp, inv[lm])})
+    docs = tmp_path / "docs"
+    cmd = [sys.executable, "-m", "diffumatch", "bench", "--data", str(tmp_path / "TOY"), "--method",
+           "ini-zoomout-resolvent", "--out", str(tmp_path / "out"), "--docs", str(docs), "-q", "--zoomout-step", "10"]
+    subprocess.run(cmd, check=True, timeout=300)
+    lines = [json.loads(x) for x in open(tmp_path / "out" / "pairs.jsonl")]
+    assert [(r["source"], r["target"]) for r in lines] == [("toy0", "toy1"), ("toy0", "toy2"), ("toy1", "toy2")]
+    assert all(set(r) >= {"source", "target", "error_x100", "seconds"} for r in lines)
+    summary = json.load(open(tmp_path / "out" / "summary.json"))
+    for key in ("dataset", "method", "protocol", "n_pairs", "mean_error_x100", "median_seconds_per_pair",
+                "machine", "date", "git_rev"):
+        assert key in summary
+    assert summary["dataset"] == "TOY" and summary["n_pairs"] == 3 and summary["mean_error_x100"] < 5
+    assert (tmp_path / "out" / "pck.png").stat().st_size > 1000
+    md = (docs / "BENCHMARKS.md").read_text()
+    assert "| TOY | ini-zoomout-resolvent | unordered | 3 |" in md
+    assert (docs / "bench" / "TOY__ini-zoomout-resolvent.json").exists()
+    # a pair file protocol and a limit
+    (tmp_path / "pairs.txt").write_text("toy2 toy0\n")
+    cmd2 = cmd[:-2] + ["--pairs", str(tmp_path / "pairs.txt"), "--out", str(tmp_path / "out2"), "--docs", ""]
+    subprocess.run(cmd2, check=True, timeout=300)
+    assert json.load(open(tmp_path / "out2" / "summary.json"))["n_pairs"] == 1
+
+
+def test_match_cli(tmp_path):
+    from diffumatch.demo import write_demo_pair
+
+    src, tgt = write_demo_pair(str(tmp_path))
+    out = tmp_path / "m.npz"
+    r = subprocess.run([sys.executable, "-m", "diffumatch", "match", src, tgt, "-o", str(out), "-q"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    d = np.load(out)
+    gt = np.loadtxt(tmp_path / "creature_gt_p2p.txt", dtype=int)
+    assert d["p2p"].dtype == np.int64 and d["p2p"].shape == gt.shape and d["fmap"].shape == (150, 150)
+    bad = subprocess.run([sys.executable, "-m", "diffumatch", "match", src, str(tmp_path / "nope.off"), "-o",
+                          str(out)], capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "no such mesh file" in bad.stderr
+
+
+def test_faust_pair_spatial_nearest_matches_protocol_check():
+    """A harness check on real data: one FAUST pair under spatial-nearest (skips without data)."""
+    from diffumatch.bench.datasets import Dataset
+    from diffumatch.spectral import prepare_file
+
+    ds = Dataset.from_folder(data_dir("FAUST_r"))
+    S, T = prepare_file(ds.shapes["080"]), prepare_file(ds.shapes["081"])
+    corr = match(S, T, "spatial-nearest")
+    errs = geodesic_errors(p2p_on_input_meshes(corr, S, T), ds.vts("080"), ds.vts("081"),
+                           geodesic_table(ds.shapes["080"], ds.vts("080")))
+    assert 3 < errs.mean() * 100 < 40
