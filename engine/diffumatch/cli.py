@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import shlex
 import sys
@@ -17,7 +18,9 @@ def _settings(args):
     if getattr(args, "zoomout_step", None):
         s.zoomout_step = args.zoomout_step
     if getattr(args, "lam", None) is not None:
-        s.lam_laplacian = s.lam_resolvent = args.lam
+        s.lam_laplacian = s.lam_resolvent = s.lam_diffmask = args.lam
+    if getattr(args, "prior", None):
+        s.prior_path = args.prior
     return s
 
 
@@ -84,6 +87,49 @@ def cmd_profile(args) -> int:
     return 0
 
 
+def cmd_prior_data(args) -> int:
+    from .prior.data import build_dataset
+
+    stats = build_dataset(args.source, args.out, n_shapes=args.shapes, n_maps=args.maps, k=args.k,
+                          seed=args.seed, data_root=args.data_root, progress=not args.quiet)
+    print(f"wrote {args.out}: {stats['n_maps']} maps of {stats['k']}x{stats['k']} from {stats['n_shapes']} "
+          f"{stats['source']} shapes ({stats['n_vertices']} vertices) in {stats['seconds']:.0f} s")
+    return 0
+
+
+def cmd_train_prior(args) -> int:
+    from .prior.data import load_dataset
+    from .prior.denoiser import DiTConfig
+    from .prior.modelcard import write_model_card
+    from .prior.train import TrainConfig, train
+    from .prior.weights import save_weights
+
+    cfg = TrainConfig(steps=args.steps, batch=args.batch, lr=args.lr, warmup=args.warmup, precond=args.precond,
+                      seed=args.seed, dit=DiTConfig(width=args.width, depth=args.depth, heads=args.heads))
+    maps = load_dataset(args.data)
+    result = train(maps, args.out, cfg, progress=not args.quiet, device=args.device)
+    st = result["stats"]
+    print(f"trained {st['n_parameters']} parameters for {st['steps']} steps in {st['seconds']:.0f} s: "
+          f"final loss {st['final_train_loss']:.4f}, held-out {st['heldout_loss']:.4f}")
+    if args.export:
+        command = "diffumatch " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+        sha = save_weights(result["ema"], args.export, cfg.precond, extra={"train_stats": st})
+        write_model_card(args.export, st, data_path=args.data, command=command, sha256=sha)
+        print(f"exported EMA weights to {args.export} (sha256 {sha})")
+    return 0
+
+
+def cmd_prior_report(args) -> int:
+    from .prior.data import load_dataset
+    from .prior.report import prior_report
+    from .prior.weights import load_prior
+
+    model = load_prior(args.weights)
+    stats = prior_report(model, load_dataset(args.data), args.out, label=os.path.basename(args.weights))
+    print(json.dumps({k: v for k, v in stats.items() if k in ("real", "samples")}, indent=2))
+    return 0
+
+
 def cmd_demo_meshes(args) -> int:
     from .demo import write_demo_pair
 
@@ -105,6 +151,7 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--cache", default=None, help="cache folder (default $DIFFUMATCH_CACHE or ~/.cache/diffumatch)")
         sp.add_argument("--zoomout-step", type=int, default=None, help="ZoomOut basis increment")
         sp.add_argument("--lam", type=float, default=None, help="mask weight lambda (overrides the method default)")
+        sp.add_argument("--prior", default=None, help="denoiser weights (.safetensors) for fast/full modes")
         sp.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
 
     modes = sorted(set(METHODS) | set(MODE_ALIASES))
@@ -133,6 +180,40 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--docs", default="docs")
     common(pr)
     pr.set_defaults(func=cmd_profile)
+
+    pd = sub.add_parser("prior-data", help="build the training set of ground-truth |C| maps for the prior")
+    pd.add_argument("--source", default="anny", choices=["anny", "faust-registrations"])
+    pd.add_argument("--out", required=True, help="output .npz")
+    pd.add_argument("--shapes", type=int, default=500, help="generated shapes (anny)")
+    pd.add_argument("--maps", type=int, default=40000, help="total maps (template<->shape, then shape<->shape)")
+    pd.add_argument("--k", type=int, default=30)
+    pd.add_argument("--seed", type=int, default=0)
+    pd.add_argument("--data-root", default=None, help="shared data folder (faust-registrations)")
+    pd.add_argument("-q", "--quiet", action="store_true")
+    pd.set_defaults(func=cmd_prior_data)
+
+    tp = sub.add_parser("train-prior", help="train the |C| denoiser (EMA, checkpoints, loss log)")
+    tp.add_argument("--data", required=True, help=".npz from prior-data")
+    tp.add_argument("--out", required=True, help="run folder (checkpoint.pt, loss.csv); resumes if present")
+    tp.add_argument("--steps", type=int, default=20000)
+    tp.add_argument("--batch", type=int, default=256)
+    tp.add_argument("--lr", type=float, default=3e-4)
+    tp.add_argument("--warmup", type=int, default=500)
+    tp.add_argument("--precond", default="edm", choices=["edm", "vp"])
+    tp.add_argument("--width", type=int, default=96)
+    tp.add_argument("--depth", type=int, default=4)
+    tp.add_argument("--heads", type=int, default=4)
+    tp.add_argument("--seed", type=int, default=0)
+    tp.add_argument("--device", default="cpu")
+    tp.add_argument("--export", default=None, help="write EMA weights (.safetensors) + model card here")
+    tp.add_argument("-q", "--quiet", action="store_true")
+    tp.set_defaults(func=cmd_train_prior)
+
+    rp = sub.add_parser("prior-report", help="PNG checks of a prior: loss vs sigma, samples, statistics")
+    rp.add_argument("--weights", default=None, help="safetensors (default: shipped)")
+    rp.add_argument("--data", required=True)
+    rp.add_argument("--out", required=True)
+    rp.set_defaults(func=cmd_prior_report)
 
     d = sub.add_parser("demo-meshes", help="write the generated, licence-free demo pair as OFF files")
     d.add_argument("out_dir")

@@ -7,6 +7,8 @@ Methods (also the ``bench`` method names):
 * ``ini-zoomout-laplacian`` / ``ini-zoomout-resolvent``: the paper's axiomatic
   rows: a randomly initialised DiffusionNet on XYZ gives descriptors, a 30x30
   mask-regularised solve gives the initial map, ZoomOut refines it to 150.
+* ``ini-zoomout-diffmask`` (mode ``fast``): the same, with the mask distilled from
+  the spectral prior on the raw (unregularised) map, "Ini + Zoomout (our mask)".
 """
 from __future__ import annotations
 
@@ -39,6 +41,10 @@ class MatchSettings:
     lam_laplacian: float = 1e-3
     lam_resolvent: float = 100.0
     resolvent_gamma: float = 0.5
+    lam_diffmask: float = 1.0      # paper supplement: lambda = 1 for Ini + Zoomout with our mask
+    mask_sigma: float = 1.0        # distillation noise level s
+    mask_samples: int = 100        # N noisy copies per distillation
+    prior_path: str | None = None  # safetensors of the denoiser (None: the shipped weights)
     net_width: int = 128
     net_blocks: int = 4
     net_out: int = 128
@@ -95,32 +101,56 @@ def _axiomatic_mask(kind: str, source: PreparedShape, target: PreparedShape, s: 
     raise ValueError(kind)
 
 
+def descriptor_coefficients(source: PreparedShape, target: PreparedShape, settings: MatchSettings):
+    """Random-weight DiffusionNet on XYZ -> spectral coefficients (k_init, d) on both shapes."""
+    s, dev = settings, settings.device
+    net = seeded_diffusionnet(s.seed, in_channels=3, out_channels=s.net_out, width=s.net_width,
+                              n_blocks=s.net_blocks, k_eig=s.net_k_eig).to(dev).eval()
+    k = s.k_init
+    out = []
+    for shape in (source, target):
+        ops = shape.torch_ops(dev)
+        out.append(fmaps.spectral_coefficients(ops["evecs"][:, :k], ops["mass"], _descriptors(shape, net, dev)))
+    return out
+
+
+def initial_map(mask_kind: str, A_s: torch.Tensor, A_t: torch.Tensor, source: PreparedShape,
+                target: PreparedShape, settings: MatchSettings, prior=None) -> torch.Tensor:
+    """The (k_init, k_init) mask-regularised map from descriptor coefficients.
+
+    mask_kind: 'laplacian' | 'resolvent' (axiomatic masks from the eigenvalues) or
+    'diffmask' (mask distilled by the prior from |C_raw|, C_raw the alpha = 0 solution).
+    """
+    if mask_kind == "diffmask":
+        from .distill import distill_mask
+
+        C_raw = fmaps.solve_masked_fmap(A_s, A_t)
+        gen = torch.Generator(device=A_s.device).manual_seed(settings.seed)
+        mask = distill_mask(prior, C_raw.abs(), settings.mask_sigma, settings.mask_samples, generator=gen)
+        return fmaps.solve_masked_fmap(A_s, A_t, mask, settings.lam_diffmask)
+    mask, lam = _axiomatic_mask(mask_kind, source, target, settings, A_s.device)
+    return fmaps.solve_masked_fmap(A_s, A_t, mask, lam)
+
+
 def ini_zoomout(source: PreparedShape, target: PreparedShape, mask_kind: str, settings: MatchSettings,
-                progress: ProgressFn | None = None, should_cancel=None) -> Correspondence:
+                progress: ProgressFn | None = None, should_cancel=None, prior=None) -> Correspondence:
     """Random-weight DiffusionNet descriptors -> masked 30x30 solve -> ZoomOut -> point map."""
     s, dev = settings, settings.device
     timings = {}
     t0 = time.perf_counter()
-    net = seeded_diffusionnet(s.seed, in_channels=3, out_channels=s.net_out, width=s.net_width,
-                              n_blocks=s.net_blocks, k_eig=s.net_k_eig).to(dev).eval()
-    feats_s = _descriptors(source, net, dev)
-    feats_t = _descriptors(target, net, dev)
+    A_s, A_t = descriptor_coefficients(source, target, s)
     timings["descriptors"] = time.perf_counter() - t0
     _check_cancel(should_cancel)
     if progress:
         progress("descriptors", 0.2)
 
     t0 = time.perf_counter()
-    ops_s, ops_t = source.torch_ops(dev), target.torch_ops(dev)
-    k = s.k_init
-    A_s = fmaps.spectral_coefficients(ops_s["evecs"][:, :k], ops_s["mass"], feats_s)
-    A_t = fmaps.spectral_coefficients(ops_t["evecs"][:, :k], ops_t["mass"], feats_t)
-    mask, lam = _axiomatic_mask(mask_kind, source, target, s, dev)
-    C_init = fmaps.solve_masked_fmap(A_s, A_t, mask, lam)
+    C_init = initial_map(mask_kind, A_s, A_t, source, target, s, prior)
     timings["solve"] = time.perf_counter() - t0
     _check_cancel(should_cancel)
 
     t0 = time.perf_counter()
+    ops_s, ops_t = source.torch_ops(dev), target.torch_ops(dev)
 
     def zo_progress(i, n):
         _check_cancel(should_cancel)
@@ -134,13 +164,15 @@ def ini_zoomout(source: PreparedShape, target: PreparedShape, mask_kind: str, se
                           f"ini-zoomout-{mask_kind}", timings)
 
 
-METHODS = ("spatial-nearest", "ini-zoomout-laplacian", "ini-zoomout-resolvent")
-MODE_ALIASES = {"laplacian": "ini-zoomout-laplacian", "resolvent": "ini-zoomout-resolvent"}
+METHODS = ("spatial-nearest", "ini-zoomout-laplacian", "ini-zoomout-resolvent", "ini-zoomout-diffmask")
+MODE_ALIASES = {"laplacian": "ini-zoomout-laplacian", "resolvent": "ini-zoomout-resolvent",
+                "fast": "ini-zoomout-diffmask"}
+NEEDS_PRIOR = ("ini-zoomout-diffmask",)
 
 
 def match(source: PreparedShape, target: PreparedShape, method: str = "ini-zoomout-resolvent",
           settings: MatchSettings | None = None, progress: ProgressFn | None = None,
-          should_cancel: Callable[[], bool] | None = None) -> Correspondence:
+          should_cancel: Callable[[], bool] | None = None, prior=None) -> Correspondence:
     """Compute a dense correspondence from ``source`` to ``target``.
 
     Args:
@@ -148,6 +180,8 @@ def match(source: PreparedShape, target: PreparedShape, method: str = "ini-zoomo
         progress: optional ``progress(stage, fraction)``.
         should_cancel: optional callable polled between stages / iterations;
             returning True raises :class:`Cancelled`.
+        prior: the loaded denoiser for methods that need one (default: load
+            ``settings.prior_path`` or the shipped weights; pass it to reuse across pairs).
     Returns:
         :class:`Correspondence` with ``p2p`` target -> source on clean vertices.
     """
@@ -157,11 +191,13 @@ def match(source: PreparedShape, target: PreparedShape, method: str = "ini-zoomo
     if method == "spatial-nearest":
         p2p = spatial_nearest(source, target)
         out = Correspondence(p2p, np.zeros((0, 0), np.float32), np.zeros((0, 0), np.float32), method)
-    elif method.startswith("ini-zoomout-"):
+    elif method in METHODS and method.startswith("ini-zoomout-"):
+        if method in NEEDS_PRIOR and prior is None:
+            from .prior.weights import load_prior
+
+            prior = load_prior(settings.prior_path, settings.device)
         kind = method[len("ini-zoomout-"):]
-        if kind not in ("laplacian", "resolvent"):
-            raise ValueError(f"unknown method '{method}'; choose from {', '.join(METHODS)}")
-        out = ini_zoomout(source, target, kind, settings, progress, should_cancel)
+        out = ini_zoomout(source, target, kind, settings, progress, should_cancel, prior)
     else:
         raise ValueError(f"unknown method '{method}'; choose from {', '.join(METHODS)}")
     out.timings["total"] = time.perf_counter() - t0

@@ -8,7 +8,7 @@ import time
 
 import numpy as np
 
-from ..pipeline import MatchSettings, match, p2p_on_input_meshes
+from ..pipeline import MODE_ALIASES, NEEDS_PRIOR, MatchSettings, match, p2p_on_input_meshes
 from ..spectral import prepare_file
 from .datasets import Dataset, make_pairs
 from .geodesic import geodesic_errors, geodesic_table, pck_curve
@@ -32,6 +32,11 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
     if limit:
         pairs = pairs[:limit]
     settings = settings or MatchSettings()
+    prior = None
+    if MODE_ALIASES.get(method, method) in NEEDS_PRIOR:  # load the denoiser once for all pairs
+        from ..prior.weights import load_prior
+
+        prior = load_prior(settings.prior_path, settings.device)
     os.makedirs(out_dir, exist_ok=True)
     jsonl = os.path.join(out_dir, "pairs.jsonl")
     done = {}
@@ -59,7 +64,7 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
                 continue
             S, T = shape(src), shape(tgt)
             t0 = time.perf_counter()
-            corr = match(S, T, method, settings)
+            corr = match(S, T, method, settings, prior=prior)
             seconds = time.perf_counter() - t0
             p2p = p2p_on_input_meshes(corr, S, T)
             vts_s, vts_t = ds.vts(src), ds.vts(tgt)

@@ -1,0 +1,51 @@
+"""Model card written next to exported weights."""
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import os
+
+import numpy as np
+
+
+def write_model_card(weights_path: str, stats: dict, data_path: str, command: str, sha256: str) -> str:
+    """Write ``<weights>.md``: data source and count, architecture, steps, losses, date, command, hash."""
+    data_stats = {}
+    try:
+        with np.load(data_path, allow_pickle=False) as d:
+            data_stats = {k[5:]: d[k].item() for k in d.files if k.startswith("stat_")}
+    except (OSError, ValueError, KeyError):
+        pass
+    source = data_stats.get("source", "unknown")
+    licence = {
+        "anny": "anny body model (PyPI `anny`): Apache-2.0 code, CC0 MakeHuman assets - may be shipped",
+        "faust-registrations": "FAUST registrations: research-only - NEVER ship these weights",
+    }.get(source, "unknown")
+    card = f"""# DiffuMatch spectral prior: {os.path.basename(weights_path)}
+
+| field | value |
+|---|---|
+| file | `{os.path.basename(weights_path)}` |
+| SHA-256 | `{sha256}` |
+| date | {_dt.date.today().isoformat()} |
+| training data | {source}: {data_stats.get('n_maps', '?')} maps |{data_stats.get('k', '?')}x{data_stats.get('k', '?')}| from {data_stats.get('n_shapes', '?')} shapes of {data_stats.get('n_vertices', '?')} vertices |
+| data licence | {licence} |
+| architecture | DiT, patch {stats['dit']['patch']}, width {stats['dit']['width']}, depth {stats['dit']['depth']}, heads {stats['dit']['heads']}, {stats['n_parameters']} parameters |
+| preconditioning / loss | {stats['precond']} |
+| steps | {stats['steps']} ({stats['seconds']:.0f} s) |
+| final training loss | {stats['final_train_loss']:.5f} |
+| held-out loss | {stats['heldout_loss']:.5f} ({stats['n_val']} held-out maps) |
+| command | `{command}` |
+
+Loading: `diffumatch.prior.weights.load_prior(path)` reads the safetensors file (no pickle).
+
+Raw statistics:
+
+```json
+{json.dumps(stats, indent=2)}
+```
+"""
+    path = os.path.splitext(weights_path)[0] + ".md"
+    with open(path, "w") as fh:
+        fh.write(card)
+    return path

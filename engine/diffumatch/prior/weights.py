@@ -1,0 +1,57 @@
+"""Saving and loading denoiser weights as safetensors (no pickled code is ever executed)."""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+
+import torch
+
+from .denoiser import DiTConfig
+from .precond import build_model
+
+WEIGHTS_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "weights")
+DEFAULT_WEIGHTS = os.path.join(WEIGHTS_DIR, "prior_anny.safetensors")
+
+
+def save_weights(model, path: str, precond: str, extra: dict | None = None) -> str:
+    """Write the denoiser's state dict + config as metadata; returns the file's SHA-256."""
+    from safetensors.torch import save_file
+
+    meta = {"config": json.dumps(model.net.config.to_dict()), "precond": precond}
+    for k, v in (extra or {}).items():
+        meta[k] = v if isinstance(v, str) else json.dumps(v)
+    state = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    tmp = path + ".tmp"
+    save_file(state, tmp, metadata=meta)
+    os.replace(tmp, path)
+    return sha256_of(path)
+
+
+def sha256_of(path: str) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def load_prior(path: str | None = None, device: str = "cpu"):
+    """The preconditioned denoiser ``D(x, sigma)`` from a safetensors file (default: the shipped one).
+
+    Raises FileNotFoundError with a clear message when the file is missing.
+    """
+    from safetensors import safe_open
+
+    path = path or DEFAULT_WEIGHTS
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"prior weights not found: {path} (train them with 'diffumatch train-prior')")
+    with safe_open(path, framework="pt", device="cpu") as fh:
+        meta = fh.metadata() or {}
+        state = {k: fh.get_tensor(k) for k in fh.keys()}
+    cfg = DiTConfig(**json.loads(meta["config"]))
+    model = build_model(cfg, meta.get("precond", "edm"))
+    model.load_state_dict(state)
+    model.eval().requires_grad_(False)
+    return model.to(device)

@@ -1,0 +1,148 @@
+import os
+import re
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from diffumatch.distill import distill_mask
+from diffumatch.prior.denoiser import DiT, DiTConfig, n_parameters
+from diffumatch.prior.precond import build_model, heun_sample, loss_fn
+
+TINY = DiTConfig(width=32, depth=2, heads=2)
+
+
+def _randomised(model):
+    """Break the zero init so the network output is not trivially zero."""
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(0.05 * torch.randn(p.shape, generator=g))
+    return model
+
+
+@pytest.mark.parametrize("precond", ["edm", "vp"])
+def test_denoiser_returns_input_as_sigma_goes_to_zero(precond):
+    model = _randomised(build_model(TINY, precond)).eval()
+    x = torch.rand(4, 1, 30, 30, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        errs = [float((model(x, s) - x).abs().max()) for s in (1e-1, 1e-2, 1e-4)]
+    assert errs[2] < 1e-3 and errs[2] < errs[1] < errs[0]
+
+
+def test_dit_shapes_and_patching():
+    net = DiT(TINY)
+    x = torch.rand(3, 1, 30, 30)
+    assert torch.equal(net.unpatchify(net.patchify(x)), x)
+    assert net.patchify(x).shape == (3, 36, 25)
+    assert net(x, torch.zeros(3)).shape == x.shape
+    assert n_parameters(DiT()) < 3_000_000
+
+
+def _diag_maps(n, seed=0):
+    rng = np.random.default_rng(seed)
+    k = 30
+    maps = np.zeros((n, k, k), np.float32)
+    idx = np.arange(k)
+    maps[:, idx, idx] = rng.uniform(0.6, 1.0, (n, k))
+    maps[:, idx[1:], idx[:-1]] = rng.uniform(0, 0.3, (n, k - 1))
+    return maps
+
+
+def test_masks_are_finite_nonnegative_and_seeded():
+    model = _randomised(build_model(TINY, "edm")).eval()
+    C = torch.as_tensor(_diag_maps(1)[0])
+    m1 = distill_mask(model, C, generator=torch.Generator().manual_seed(3))
+    m2 = distill_mask(model, C, generator=torch.Generator().manual_seed(3))
+    m3 = distill_mask(model, C, generator=torch.Generator().manual_seed(4))
+    assert m1.shape == (30, 30) and torch.isfinite(m1).all() and (m1 >= 0).all()
+    assert torch.equal(m1, m2) and not torch.equal(m1, m3)
+    batch = distill_mask(model, torch.stack([C, C]), generator=torch.Generator().manual_seed(3))
+    assert batch.shape == (2, 30, 30)
+
+
+def test_few_training_steps_lower_the_loss(tmp_path):
+    from diffumatch.prior.train import TrainConfig, heldout_loss, train
+
+    maps = _diag_maps(512)
+    cfg = TrainConfig(steps=150, batch=64, lr=1e-3, warmup=10, log_every=10, checkpoint_every=100, dit=TINY)
+    t0 = time.perf_counter()
+    fresh = build_model(TINY, "edm")
+    before = heldout_loss(fresh, maps[:64], "edm")
+    result = train(maps, str(tmp_path), cfg, progress=False)
+    assert time.perf_counter() - t0 < 60
+    after = heldout_loss(result["ema"], maps[:64], "edm")
+    assert after < 0.7 * before
+    lines = (tmp_path / "loss.csv").read_text().splitlines()
+    assert lines[0] == "step,loss,lr,seconds" and len(lines) == 16
+    # resuming a finished run is a no-op that keeps the step count
+    again = train(maps, str(tmp_path), cfg, progress=False)
+    assert again["stats"]["steps"] == 150
+
+
+def test_weights_roundtrip_without_pickle(tmp_path):
+    from diffumatch.prior.weights import load_prior, save_weights, sha256_of
+
+    model = _randomised(build_model(TINY, "vp"))
+    path = str(tmp_path / "w.safetensors")
+    sha = save_weights(model, path, "vp")
+    assert sha == sha256_of(path)
+    loaded = load_prior(path)
+    x = torch.rand(2, 1, 30, 30)
+    with torch.no_grad():
+        assert torch.allclose(loaded(x, 0.5), model.eval()(x, 0.5))
+    with open(path, "rb") as fh:
+        assert b"pickle" not in fh.read(200)
+    with pytest.raises(FileNotFoundError, match="prior weights not found"):
+        load_prior(str(tmp_path / "missing.safetensors"))
+
+
+def test_heun_sampler_shapes():
+    model = build_model(TINY, "edm").eval()
+    out = heun_sample(model, (2, 1, 30, 30), steps=4, generator=torch.Generator().manual_seed(0))
+    assert out.shape == (2, 1, 30, 30) and torch.isfinite(out).all()
+
+
+def test_registered_shapes_give_identity_gt_and_right_shapes(small_creature):
+    from diffumatch.demo import bend
+    from diffumatch.prior.data import gt_abs_fmap, shape_basis
+
+    v, f = small_creature
+    ev, m = shape_basis(v, f, 30)
+    C_self = gt_abs_fmap(ev, ev, m)
+    assert C_self.shape == (30, 30) and C_self.dtype == np.float32
+    assert np.allclose(C_self, np.eye(30), atol=1e-5)
+    ev2, m2 = shape_basis(bend(v, 0.4), f, 30)
+    C = gt_abs_fmap(ev, ev2, m2)
+    assert np.trace(C[:6, :6] ** 2) / (C[:6, :6] ** 2).sum() > 0.8  # near-isometry: low block nearly diagonal
+
+
+def test_anny_generator_is_registered():
+    pytest.importorskip("anny", reason="the optional 'anny' package (engine[prior]) is not installed")
+    from diffumatch.prior.data import AnnyGenerator
+
+    gen = AnnyGenerator(seed=0)
+    people = gen.sample(2)
+    assert people.shape == (2, len(gen.keep), 3) and len(gen.keep) == 13348
+    assert not np.allclose(people[0], people[1])
+    assert gen.faces.max() == len(gen.keep) - 1
+
+
+SHIPPED = os.path.join(os.path.dirname(__file__), "..", "engine", "diffumatch", "prior", "weights")
+
+
+def test_shipped_weights_match_model_card():
+    from diffumatch.prior.weights import DEFAULT_WEIGHTS, load_prior, sha256_of
+
+    if not os.path.exists(DEFAULT_WEIGHTS):
+        pytest.fail(f"shipped prior weights missing: {DEFAULT_WEIGHTS}")
+    card = open(os.path.splitext(DEFAULT_WEIGHTS)[0] + ".md").read()
+    sha = re.search(r"SHA-256 \| `([0-9a-f]{64})`", card).group(1)
+    assert sha == sha256_of(DEFAULT_WEIGHTS)
+    assert os.path.getsize(DEFAULT_WEIGHTS) < 20 * 2**20
+    assert "anny" in card and "NEVER ship" not in card
+    model = load_prior()
+    with torch.no_grad():
+        out = model(torch.rand(2, 1, 30, 30), 1.0)
+    assert out.shape == (2, 1, 30, 30)
