@@ -5,18 +5,25 @@
 Layout of the zip (what Blender's extension installer expects, manifest at the root):
     blender_manifest.toml, __init__.py, <add-on modules>, engine/diffumatch/... (bundled engine)
 
-Usage: python build.py [--out dist/] [--no-blender]
-Validation: Blender's ``--command extension validate`` when a ``blender`` binary is
-found (or $BLENDER), otherwise the same manifest checks done here.
+Usage: python build.py [--out dist/] [--no-blender] [--blender-python PY]
+Validation: the manifest checks done here, then Blender's own validator wherever one
+is found: ``blender --command extension validate`` for a ``blender`` binary ($BLENDER or
+on PATH), and ``bl_pkg/cli/blender_ext.py validate`` (plain Python, with the valid tags of
+that Blender) from the PyPI ``bpy`` module of ``--blender-python`` / $DIFFUMATCH_BLENDER_PYTHON
+or the project's ``.venv-blender``.
 """
 from __future__ import annotations
 
 import argparse
+import glob
+import json
 import os
 import re
+import runpy
 import shutil
 import subprocess
 import sys
+import tempfile
 import zipfile
 
 try:
@@ -28,6 +35,8 @@ ROOT = os.path.dirname(os.path.abspath(__file__))
 REQUIRED = ("schema_version", "id", "version", "name", "tagline", "maintainer", "type",
             "blender_version_min", "license")
 SKIP_DIRS = {"__pycache__", ".pytest_cache"}
+# what the zip carries: sources, metadata and model weights (safetensors: no pickles)
+KEEP_SUFFIXES = (".py", ".toml", ".json", ".md", ".txt", ".safetensors")
 
 
 def validate_manifest(manifest: dict) -> list[str]:
@@ -53,8 +62,11 @@ def validate_manifest(manifest: dict) -> list[str]:
     for key, reason in manifest.get("permissions", {}).items():
         if key not in ("files", "network", "clipboard", "camera", "microphone"):
             errors.append(f"unknown permission '{key}'")
-        if not reason or reason.endswith("."):
-            errors.append(f"permission '{key}' needs a reason without a trailing period")
+        if not reason or reason.endswith(".") or len(reason) > 64:
+            errors.append(f"permission '{key}' needs a reason of at most 64 characters without a trailing period")
+    tags = manifest.get("tags", [])
+    if not isinstance(tags, list) or not all(isinstance(t, str) for t in tags):
+        errors.append("tags must be a list of strings")
     return errors
 
 
@@ -62,7 +74,7 @@ def _add_tree(zf: zipfile.ZipFile, src: str, arc_prefix: str) -> None:
     for dirpath, dirnames, filenames in os.walk(src):
         dirnames[:] = sorted(d for d in dirnames if d not in SKIP_DIRS and not d.endswith(".egg-info"))
         for f in sorted(filenames):
-            if f.endswith((".pyc", ".pyo")):
+            if not f.endswith(KEEP_SUFFIXES):
                 continue
             full = os.path.join(dirpath, f)
             rel = os.path.relpath(full, src)
@@ -85,7 +97,7 @@ def build(out_dir: str) -> str:
     return path
 
 
-def validate_zip(path: str, use_blender: bool = True) -> None:
+def validate_zip(path: str, use_blender: bool = True, blender_python: str | None = None) -> None:
     with zipfile.ZipFile(path) as zf:
         names = set(zf.namelist())
         for needed in ("blender_manifest.toml", "__init__.py", "engine/diffumatch/__init__.py"):
@@ -94,24 +106,62 @@ def validate_zip(path: str, use_blender: bool = True) -> None:
         problems = validate_manifest(tomllib.loads(zf.read("blender_manifest.toml").decode()))
         if problems:
             raise SystemExit(f"{path}: " + "; ".join(problems))
-    blender = os.environ.get("BLENDER") or shutil.which("blender")
-    if use_blender and blender:
-        r = subprocess.run([blender, "--background", "--factory-startup", "--command", "extension", "validate", path],
-                           capture_output=True, text=True, timeout=300)
-        if r.returncode != 0:
-            raise SystemExit(f"Blender rejected {path}:\n{r.stdout}\n{r.stderr}")
-        print(f"validated with {blender}")
-    else:
-        print("validated with build.py's manifest checks (no Blender binary found)")
+    checked = ["build.py's manifest checks"]
+    if use_blender:
+        blender = os.environ.get("BLENDER") or shutil.which("blender")
+        if blender:
+            r = subprocess.run([blender, "--background", "--factory-startup", "--command", "extension", "validate",
+                                path], capture_output=True, text=True, timeout=300)
+            if r.returncode != 0:
+                raise SystemExit(f"Blender rejected {path}:\n{r.stdout}\n{r.stderr}")
+            checked.append(blender)
+        ext = find_blender_ext(blender_python)
+        if ext:
+            cli, tags = ext
+            with tempfile.TemporaryDirectory() as tmp:
+                tags_json = os.path.join(tmp, "tags.json")
+                if tags:
+                    ns = runpy.run_path(tags)
+                    with open(tags_json, "w") as fh:
+                        json.dump({"add-on": sorted(ns["addons"]), "theme": sorted(ns["themes"])}, fh)
+                r = subprocess.run([sys.executable, cli, "validate", "--valid-tags", tags_json if tags else "", path],
+                                   capture_output=True, text=True, timeout=120)
+            if r.returncode != 0:
+                raise SystemExit(f"Blender's extension validator ({cli}) rejected {path}:\n{r.stdout}\n{r.stderr}")
+            checked.append(cli)
+    print("validated with " + " and ".join(checked))
+
+
+def find_blender_ext(blender_python: str | None = None):
+    """(blender_ext.py, tags.py or None) of a PyPI ``bpy`` install, or None."""
+    candidates = [blender_python, os.environ.get("DIFFUMATCH_BLENDER_PYTHON"),
+                  os.path.join(ROOT, ".venv-blender", "bin", "python")]
+    for py in candidates:
+        if not py or not os.path.isfile(py):
+            continue
+        try:
+            r = subprocess.run([py, "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+                               capture_output=True, text=True, timeout=60)
+        except (OSError, subprocess.TimeoutExpired):
+            continue
+        site = r.stdout.strip()
+        clis = sorted(glob.glob(os.path.join(site, "bpy", "*", "scripts", "addons_core", "bl_pkg", "cli",
+                                             "blender_ext.py")))
+        if clis:
+            tags = glob.glob(os.path.join(site, "bpy", "*", "scripts", "modules", "_bpy_internal", "extensions",
+                                          "tags.py"))
+            return clis[-1], (tags[0] if tags else None)
+    return None
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default=os.path.join(ROOT, "dist"))
     ap.add_argument("--no-blender", action="store_true", help="skip Blender's own validator")
+    ap.add_argument("--blender-python", default=None, help="a Python with the PyPI bpy module (for its validator)")
     args = ap.parse_args(argv)
     path = build(args.out)
-    validate_zip(path, use_blender=not args.no_blender)
+    validate_zip(path, use_blender=not args.no_blender, blender_python=args.blender_python)
     print(path)
     return 0
 

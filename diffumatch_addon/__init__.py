@@ -1,14 +1,18 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
-"""DiffuMatch Blender add-on: registration only.
+"""DiffuMatch Blender extension: dense correspondence between two meshes.
 
-The add-on is a thin layer over the engine (``diffumatch`` package), which runs
-in its own Python interpreter; see README.md. The Match Selected operator and the
-transfer write-back come with the add-on issue; this module registers the
-preferences (where the engine interpreter lives) and the sidebar panel.
+A thin layer over the engine (the bundled ``engine/diffumatch`` package), which runs
+in its own Python interpreter: the add-on exports the evaluated meshes, starts the
+engine with an argument list, follows its JSON-lines progress and writes the results
+back as new layers / objects. Scripts: :func:`match` (see ``api.py``); headless runs:
+``batch.py``.
 """
-from . import preferences, panel
+from . import operators, panel, preferences
+from .api import DiffuMatchError, match
 
-_modules = (preferences, panel)
+_modules = (preferences, operators, panel)
+
+__all__ = ["DiffuMatchError", "match", "register", "unregister"]
 
 
 def register():

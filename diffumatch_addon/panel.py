@@ -1,6 +1,14 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
-"""The "DiffuMatch" tab of the 3D Viewport sidebar."""
+"""The "DiffuMatch" tab of the 3D Viewport sidebar (N)."""
 import bpy
+
+from .operators import SETTING_NAMES, DIFFUMATCH_OT_match_selected, State
+
+
+def _pair(context):
+    target = context.active_object
+    sources = [o for o in context.selected_objects if o is not target]
+    return (sources[0] if len(sources) == 1 else None), target, sources
 
 
 class DIFFUMATCH_PT_main(bpy.types.Panel):
@@ -11,17 +19,78 @@ class DIFFUMATCH_PT_main(bpy.types.Panel):
 
     def draw(self, context):
         layout = self.layout
-        selected = [o for o in context.selected_objects if o.type == "MESH"]
-        active = context.active_object
+        s = context.scene.diffumatch
+        source, target, sources = _pair(context)
+
+        col = layout.column(align=True)
+        names = ", ".join(o.name for o in sources) or "-"
+        col.label(text=f"Source: {names}", icon="MESH_DATA" if source and source.type == "MESH" else "DOT")
+        col.label(text=f"Target: {target.name if target else '-'}", icon="MESH_DATA" if target else "DOT")
+
+        layout.row().prop(s, "mode", expand=True)
+
+        box = layout.box()
+        box.label(text="Transfer to target")
+        smesh = source.data if source is not None and source.type == "MESH" else None
+        row = box.row(align=True)
+        row.prop(s, "transfer_uv", text="")
+        if smesh is not None:
+            row.prop_search(s, "uv_map", smesh, "uv_layers", text="UV Map")
+        else:
+            row.prop(s, "uv_map", text="UV Map")
+        row.active = s.transfer_uv
+        row = box.row(align=True)
+        row.prop(s, "transfer_color", text="")
+        if smesh is not None:
+            row.prop_search(s, "color_attribute", smesh, "color_attributes", text="Colour")
+        else:
+            row.prop(s, "color_attribute", text="Colour")
+        row.active = s.transfer_color
+        box.prop(s, "transfer_vertex_groups")
+        layout.prop(s, "arap")
+
         col = layout.column()
-        col.label(text=f"Target (active): {active.name if active else '-'}")
-        sources = [o.name for o in selected if o is not active]
-        col.label(text=f"Source (selected): {', '.join(sources) or '-'}")
+        col.scale_y = 1.4
+        col.enabled = not State.running
+        op = col.operator(DIFFUMATCH_OT_match_selected.bl_idname, icon="UV_SYNC_SELECT")
+        for name in SETTING_NAMES:
+            setattr(op, name, getattr(s, name))
+
+        if State.running:
+            layout.progress(factor=State.fraction, type="BAR",
+                            text=f"{100 * State.fraction:.0f}%  {State.stage}")
+            layout.label(text="Esc cancels", icon="CANCEL")
+        elif State.message:
+            layout.label(text=State.message, icon=State.message_icon)
+            for line in State.created:
+                layout.label(text=line, icon="ADD")
+
+
+class DIFFUMATCH_PT_advanced(bpy.types.Panel):
+    bl_label = "Advanced"
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = "DiffuMatch"
+    bl_parent_id = "DIFFUMATCH_PT_main"
+    bl_options = {"DEFAULT_CLOSED"}
+
+    def draw(self, context):
+        s = context.scene.diffumatch
+        layout = self.layout
+        layout.use_property_split = True
+        layout.prop(s, "arap_iterations")
+        layout.prop(s, "seed")
+        layout.prop(s, "device")
+
+
+classes = (DIFFUMATCH_PT_main, DIFFUMATCH_PT_advanced)
 
 
 def register():
-    bpy.utils.register_class(DIFFUMATCH_PT_main)
+    for c in classes:
+        bpy.utils.register_class(c)
 
 
 def unregister():
-    bpy.utils.unregister_class(DIFFUMATCH_PT_main)
+    for c in reversed(classes):
+        bpy.utils.unregister_class(c)

@@ -1,0 +1,47 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Scripting API: one call per match, synchronous, raising on failure.
+
+    import bpy, addon_utils
+    dm = addon_utils.enable("bl_ext.user_default.diffumatch")
+    dm.match(bpy.data.objects["Source"], bpy.data.objects["Target"], uv=True, arap=True)
+"""
+from __future__ import annotations
+
+import bpy
+
+
+class DiffuMatchError(RuntimeError):
+    """The match did not happen; the scene is unchanged. The message says why."""
+
+
+def match(source, target, *, mode: str = "fast", uv=True, color=False, vertex_groups: bool = False,
+          arap: bool = False, arap_iterations: int = 20, seed: int = 0, device: str = "DEFAULT",
+          method: str = "") -> list[str]:
+    """Match ``source`` to ``target`` (objects or names) and write the results onto ``target``.
+
+    Args:
+        uv / color: True (the source's active layer), a layer name, or False.
+        vertex_groups: transfer all of the source's vertex groups.
+        arap: also create ``<source>_in_<target>_topology``.
+        mode: "fast" or "full"; ``method`` overrides it with an engine method name.
+    Returns:
+        What was created (e.g. ``["UV map 'DiffuMatch_UV'"]``).
+    Raises:
+        DiffuMatchError: bad input, missing engine, engine failure.
+    """
+    from .operators import State
+
+    def name(x):
+        return x if isinstance(x, str) else x.name
+
+    kwargs = dict(source=name(source), target=name(target), mode=mode, transfer_uv=bool(uv),
+                  uv_map=uv if isinstance(uv, str) else "", transfer_color=bool(color),
+                  color_attribute=color if isinstance(color, str) else "", transfer_vertex_groups=vertex_groups,
+                  arap=arap, arap_iterations=arap_iterations, seed=seed, device=device, method=method)
+    try:
+        result = bpy.ops.diffumatch.match_selected("EXEC_DEFAULT", **kwargs)
+    except RuntimeError as exc:  # the operator's ERROR report
+        raise DiffuMatchError(str(exc).removeprefix("Error: ").strip()) from None
+    if "FINISHED" not in result:
+        raise DiffuMatchError(State.message or "the match did not finish")
+    return list(State.created)
