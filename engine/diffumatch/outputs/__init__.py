@@ -1,0 +1,18 @@
+"""Correspondence outputs: precise maps, attribute transfer, ARAP reconstruction, large meshes.
+
+* :mod:`.precise` - target vertex -> (source triangle, barycentric coordinates).
+* :mod:`.transfer` - per-vertex values, vertex groups, per-corner values, seam-aware UVs.
+* :mod:`.arap` - the target deformed into the source's pose (ARAP with a data term).
+* :mod:`.proxy` - matching meshes above a vertex budget through decimated proxies.
+"""
+from .arap import arap_reconstruct
+from .precise import PreciseMap, precise_map
+from .proxy import LargeMatch, match_large
+from .transfer import (InputMesh, PolygonLayout, seam_stretch_fraction, transfer_corner_values,
+                       transfer_uvs, transfer_vertex_groups, transfer_vertex_values)
+
+__all__ = [
+    "InputMesh", "LargeMatch", "PolygonLayout", "PreciseMap", "arap_reconstruct", "match_large", "precise_map",
+    "seam_stretch_fraction", "transfer_corner_values", "transfer_uvs", "transfer_vertex_groups",
+    "transfer_vertex_values",
+]
