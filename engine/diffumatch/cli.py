@@ -130,6 +130,15 @@ def cmd_prior_report(args) -> int:
     return 0
 
 
+def cmd_bench_outputs(args) -> int:
+    from .bench.outputs_bench import run_outputs_bench
+
+    budgets = [int(b) for b in args.budgets.split(",") if b]
+    run_outputs_bench(args.data or None, n_pairs=args.pairs, docs=args.docs or None, budgets=budgets,
+                      cache_dir=args.cache)
+    return 0
+
+
 def cmd_demo_meshes(args) -> int:
     from .demo import write_demo_pair
 
@@ -214,6 +223,14 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--data", required=True)
     rp.add_argument("--out", required=True)
     rp.set_defaults(func=cmd_prior_report)
+
+    bo = sub.add_parser("bench-outputs", help="correspondence outputs: ARAP reconstruction, seams, timings")
+    bo.add_argument("--data", default=None, help="FAUST_r folder (reconstruction with ground truth; '' to skip)")
+    bo.add_argument("--pairs", type=int, default=5, help="first N pairs of the dataset protocol")
+    bo.add_argument("--docs", default="docs", help="folder of BENCHMARKS.md, bench/*.json and images/ ('' to skip)")
+    bo.add_argument("--budgets", default="10000,5000", help="proxy vertex budgets of the 200k-vertex run")
+    bo.add_argument("--cache", default=None, help="cache folder (default $DIFFUMATCH_CACHE or ~/.cache/diffumatch)")
+    bo.set_defaults(func=cmd_bench_outputs)
 
     d = sub.add_parser("demo-meshes", help="write the generated, licence-free demo pair as OFF files")
     d.add_argument("out_dir")
