@@ -32,6 +32,7 @@ class State:
     message = ""
     message_icon = "INFO"
     created: list = []
+    last_job_dir = None  # kept only with $DIFFUMATCH_KEEP_JOB (debugging, tests)
 
 
 def _tag_redraw():
@@ -161,6 +162,8 @@ class MatchJob:
     def cleanup(self):
         if self.engine is not None and self.engine.running:
             self.engine.cancel()
+        if self.dir and os.environ.get("DIFFUMATCH_KEEP_JOB"):
+            State.last_job_dir = self.dir
         exchange.remove_job_dir(self.dir)
         self.dir = None
 

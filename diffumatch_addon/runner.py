@@ -256,6 +256,11 @@ class EngineProcess:
             return msg
         if rc is not None and rc < 0:
             return f"the engine process was killed (signal {-rc}) before it finished"
+        missing = [ln for ln in self.stderr_tail if "No module named" in ln]
+        if missing:  # the engine could not even import its own package
+            mod = missing[-1].split("No module named", 1)[1].strip(" '\"")
+            return (f"the engine Python ({self.python}) lacks the module '{mod}': install the engine's "
+                    "requirements into it, or press 'Create Engine Environment' in the add-on preferences")
         tail = " | ".join(line for line in self.stderr_tail[-6:] if line.strip())
         if rc == 0:
             return "the engine exited without a result" + (f": {tail}" if tail else "")
