@@ -31,6 +31,12 @@ class Cancelled(RuntimeError):
 ProgressFn = Callable[[str, float], None]
 
 
+def _zero_shot_defaults():
+    from .zeroshot import ZeroShotSettings
+
+    return ZeroShotSettings()
+
+
 @dataclass
 class MatchSettings:
     """Knobs of the spectral pipelines (defaults follow the paper unless noted)."""
@@ -45,6 +51,7 @@ class MatchSettings:
     mask_sigma: float = 1.0        # distillation noise level s
     mask_samples: int = 100        # N noisy copies per distillation
     prior_path: str | None = None  # safetensors of the denoiser (None: the shipped weights)
+    zero_shot: "ZeroShotSettings" = field(default_factory=lambda: _zero_shot_defaults())
     net_width: int = 128
     net_blocks: int = 4
     net_out: int = 128
@@ -164,10 +171,40 @@ def ini_zoomout(source: PreparedShape, target: PreparedShape, mask_kind: str, se
                           f"ini-zoomout-{mask_kind}", timings)
 
 
-METHODS = ("spatial-nearest", "ini-zoomout-laplacian", "ini-zoomout-resolvent", "ini-zoomout-diffmask")
+def zero_shot(source: PreparedShape, target: PreparedShape, settings: MatchSettings, prior,
+              progress: ProgressFn | None = None, should_cancel=None) -> Correspondence:
+    """Full DiffuMatch: per-pair optimisation (:mod:`.zeroshot`), then ZoomOut to k_final."""
+    from .zeroshot import optimise_pair
+
+    zs = settings.zero_shot
+    zs.seed, zs.device = settings.seed, settings.device
+
+    def step_progress(i, n, losses):
+        if progress:
+            progress("optimise", 0.9 * i / n)
+
+    res = optimise_pair(source, target, prior, zs, step_progress, should_cancel)
+    ops_s, ops_t = source.torch_ops(settings.device), target.torch_ops(settings.device)
+    t0 = time.perf_counter()
+
+    def zo_progress(i, n):
+        _check_cancel(should_cancel)
+        if progress:
+            progress("zoomout", 0.9 + 0.1 * i / n)
+
+    C, p2p = fmaps.zoomout(res.C12, ops_s["evecs"], ops_t["evecs"], ops_t["mass"], settings.k_final,
+                           settings.zoomout_step, progress=zo_progress)
+    timings = {f"optimise_{k}": v for k, v in res.profile.items()}
+    timings.update(optimise=res.seconds, zoomout=time.perf_counter() - t0)
+    return Correspondence(p2p.cpu().numpy().astype(np.int64), C.cpu().numpy(), res.C12.cpu().numpy(),
+                          "diffumatch", timings)
+
+
+METHODS = ("spatial-nearest", "ini-zoomout-laplacian", "ini-zoomout-resolvent", "ini-zoomout-diffmask",
+           "diffumatch")
 MODE_ALIASES = {"laplacian": "ini-zoomout-laplacian", "resolvent": "ini-zoomout-resolvent",
-                "fast": "ini-zoomout-diffmask"}
-NEEDS_PRIOR = ("ini-zoomout-diffmask",)
+                "fast": "ini-zoomout-diffmask", "full": "diffumatch"}
+NEEDS_PRIOR = ("ini-zoomout-diffmask", "diffumatch")
 
 
 def match(source: PreparedShape, target: PreparedShape, method: str = "ini-zoomout-resolvent",
@@ -191,13 +228,16 @@ def match(source: PreparedShape, target: PreparedShape, method: str = "ini-zoomo
     if method == "spatial-nearest":
         p2p = spatial_nearest(source, target)
         out = Correspondence(p2p, np.zeros((0, 0), np.float32), np.zeros((0, 0), np.float32), method)
-    elif method in METHODS and method.startswith("ini-zoomout-"):
+    elif method in METHODS:
         if method in NEEDS_PRIOR and prior is None:
             from .prior.weights import load_prior
 
             prior = load_prior(settings.prior_path, settings.device)
-        kind = method[len("ini-zoomout-"):]
-        out = ini_zoomout(source, target, kind, settings, progress, should_cancel, prior)
+        if method == "diffumatch":
+            out = zero_shot(source, target, settings, prior, progress, should_cancel)
+        else:
+            out = ini_zoomout(source, target, method[len("ini-zoomout-"):], settings, progress, should_cancel,
+                              prior)
     else:
         raise ValueError(f"unknown method '{method}'; choose from {', '.join(METHODS)}")
     out.timings["total"] = time.perf_counter() - t0

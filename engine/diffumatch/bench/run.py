@@ -1,6 +1,7 @@
 """Run a method over a dataset's pairs and score it per the protocol."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import statistics
@@ -85,7 +86,7 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
         "median_prepare_seconds": float(statistics.median(prep_seconds.values())) if prep_seconds else 0.0,
         "peak_rss_mb": peak_rss_mb(), "machine": machine_description(), "date": today(),
         "git_rev": git_revision(os.path.dirname(os.path.abspath(__file__))),
-        "settings": settings.__dict__, "pck_thresholds": PCK_THRESHOLDS.round(5).tolist(),
+        "settings": dataclasses.asdict(settings), "pck_thresholds": PCK_THRESHOLDS.round(5).tolist(),
         "pck": pck.round(4).tolist(),
     }
     write_json(os.path.join(out_dir, "summary.json"), summary)

@@ -1,0 +1,154 @@
+"""Zero-shot DiffuMatch: optimise a fresh DiffusionNet per pair with L_proper + L_SDS (paper Sec. 4.2).
+
+Each step:
+  1. descriptors F_S, F_T = f_theta(XYZ); coefficients A = Phi^T M F (k = 30);
+  2. raw maps C12 = argmin ||C A_S - A_T||^2 and C21 (alpha = 0, differentiable);
+  3. masks distilled from |C_raw| by the prior (no gradient), masked maps C_reg,
+     ZoomOut 30 -> 40 of C_reg (detached) -> C_proper;
+  4. L_proper = ||C_raw - C_proper[:30, :30]||^2;
+     L_SDS: x = |C_raw| + sigma n, target D(x, sigma) (no backprop through D),
+     loss w(sigma) ||(|C_raw| - target)||^2 / 2, whose gradient is the SDS direction;
+  5. Adam step on theta only.
+The final map is the masked map of the optimised descriptors, refined by ZoomOut to k_final.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+import torch
+
+from . import fmaps
+from .diffusionnet import seeded_diffusionnet
+from .distill import distill_mask
+from .spectral import PreparedShape
+
+
+@dataclass
+class ZeroShotSettings:
+    iterations: int = 300
+    lr: float = 1e-3
+    k: int = 30                 # size of raw / masked maps
+    k_proper: int = 40          # ZoomOut target of the in-loop proper map
+    proper_step: int = 5        # ZoomOut increment inside the loop (cheaper than 1)
+    lam: float = 1.0            # mask weight in the masked solve
+    w_proper: float = 1.0
+    w_sds: float = 1.0
+    sds_sigma: tuple = (0.02, 0.5)  # log-uniform range of the SDS noise level
+    mask_every: int = 1         # recompute masks / proper maps every this many steps
+    mask_samples: int = 100
+    mask_sigma: float = 1.0
+    net_width: int = 128
+    net_blocks: int = 4
+    net_out: int = 128
+    net_k_eig: int = 128
+    dropout: float = 0.0
+    seed: int = 0
+    device: str = "cpu"
+    losses: tuple = ("proper", "sds")   # ablations: any subset; "mask" is implied by "proper"
+
+
+@dataclass
+class ZeroShotResult:
+    A_src: torch.Tensor
+    A_tgt: torch.Tensor
+    C12: torch.Tensor            # (k, k) final masked map, source -> target
+    history: list = field(default_factory=list)
+    seconds: float = 0.0
+    profile: dict = field(default_factory=dict)
+
+
+def _proper_map(C_reg: torch.Tensor, ops_src, ops_tgt, k_end: int, step: int) -> torch.Tensor:
+    """ZoomOut k -> k_end of a (detached) map, cut back to its original size."""
+    k = C_reg.shape[0]
+    C, _ = fmaps.zoomout(C_reg.detach(), ops_src["evecs"][:, :k_end], ops_tgt["evecs"][:, :k_end],
+                         ops_tgt["mass"], k_end, step)
+    return C[:k, :k]
+
+
+def optimise_pair(source: PreparedShape, target: PreparedShape, prior, settings: ZeroShotSettings,
+                  progress: Callable | None = None, should_cancel: Callable[[], bool] | None = None
+                  ) -> ZeroShotResult:
+    """Run the per-pair optimisation; returns the final descriptors' coefficients and map.
+
+    progress(step, total, losses: dict) is called every step; should_cancel() is polled
+    every step and raises :class:`diffumatch.pipeline.Cancelled`.
+    """
+    from .pipeline import Cancelled
+
+    s, dev = settings, settings.device
+    torch.manual_seed(s.seed)
+    net = seeded_diffusionnet(s.seed, in_channels=3, out_channels=s.net_out, width=s.net_width,
+                              n_blocks=s.net_blocks, k_eig=s.net_k_eig, dropout=s.dropout).to(dev)
+    net.train()
+    opt = torch.optim.Adam(net.parameters(), lr=s.lr)
+    gen = torch.Generator(device=dev).manual_seed(s.seed)
+    ops_s, ops_t = source.torch_ops(dev), target.torch_ops(dev)
+    k = s.k
+    prof = {"descriptors": 0.0, "backward": 0.0, "masks": 0.0, "proper_zoomout": 0.0, "sds": 0.0}
+    history = []
+    t_start = time.perf_counter()
+    C_proper = None
+    log_lo, log_hi = math.log(s.sds_sigma[0]), math.log(s.sds_sigma[1])
+    for it in range(s.iterations):
+        if should_cancel is not None and should_cancel():
+            raise Cancelled("zero-shot optimisation was cancelled")
+        t0 = time.perf_counter()
+        F_s, F_t = net(ops_s["verts"], ops_s), net(ops_t["verts"], ops_t)
+        A_s = fmaps.spectral_coefficients(ops_s["evecs"][:, :k], ops_s["mass"], F_s)
+        A_t = fmaps.spectral_coefficients(ops_t["evecs"][:, :k], ops_t["mass"], F_t)
+        C_raw = torch.stack([fmaps.solve_masked_fmap(A_s, A_t), fmaps.solve_masked_fmap(A_t, A_s)])  # 12, 21
+        prof["descriptors"] += time.perf_counter() - t0
+        losses = {}
+        total = C_raw.new_zeros(())
+        if "proper" in s.losses:
+            if C_proper is None or it % s.mask_every == 0:
+                t0 = time.perf_counter()
+                with torch.no_grad():
+                    masks = distill_mask(prior, C_raw.detach().abs(), s.mask_sigma, s.mask_samples, generator=gen)
+                    C_reg12 = fmaps.solve_masked_fmap(A_s.detach(), A_t.detach(), masks[0], s.lam)
+                    C_reg21 = fmaps.solve_masked_fmap(A_t.detach(), A_s.detach(), masks[1], s.lam)
+                prof["masks"] += time.perf_counter() - t0
+                t0 = time.perf_counter()
+                with torch.no_grad():
+                    C_proper = torch.stack([_proper_map(C_reg12, ops_s, ops_t, s.k_proper, s.proper_step),
+                                            _proper_map(C_reg21, ops_t, ops_s, s.k_proper, s.proper_step)])
+                prof["proper_zoomout"] += time.perf_counter() - t0
+            l_proper = ((C_raw - C_proper) ** 2).sum(dim=(1, 2)).mean()
+            losses["proper"] = float(l_proper)
+            total = total + s.w_proper * l_proper
+        if "sds" in s.losses:
+            t0 = time.perf_counter()
+            X = C_raw.abs()
+            sigma = torch.exp(torch.empty(2, device=dev).uniform_(log_lo, log_hi, generator=gen))
+            with torch.no_grad():
+                noisy = X.detach() + sigma[:, None, None] * torch.randn(X.shape, generator=gen, device=dev)
+                target = prior(noisy[:, None], sigma)[:, 0]
+            # gradient of this term w.r.t. X is w * (X - D(x, sigma)): the SDS direction
+            w = 1.0 / sigma  # (x - D)/sigma as in the SDS gradient of the paper
+            l_sds = 0.5 * (w[:, None, None] * (X - target) ** 2).sum(dim=(1, 2)).mean()
+            losses["sds"] = float(l_sds)
+            total = total + s.w_sds * l_sds
+            prof["sds"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        opt.zero_grad(set_to_none=True)
+        if total.requires_grad:
+            total.backward()
+            opt.step()
+        prof["backward"] += time.perf_counter() - t0
+        losses["total"] = float(total)
+        history.append(losses)
+        if progress is not None:
+            progress(it + 1, s.iterations, losses)
+    net.eval()
+    with torch.no_grad():
+        F_s, F_t = net(ops_s["verts"], ops_s), net(ops_t["verts"], ops_t)
+        A_s = fmaps.spectral_coefficients(ops_s["evecs"][:, :k], ops_s["mass"], F_s)
+        A_t = fmaps.spectral_coefficients(ops_t["evecs"][:, :k], ops_t["mass"], F_t)
+        C_raw = fmaps.solve_masked_fmap(A_s, A_t)
+        mask = distill_mask(prior, C_raw.abs(), s.mask_sigma, s.mask_samples, generator=gen)
+        C12 = fmaps.solve_masked_fmap(A_s, A_t, mask, s.lam)
+    return ZeroShotResult(A_s, A_t, C12, history, time.perf_counter() - t_start, prof)
