@@ -289,3 +289,19 @@ def test_match_large_within_budget_is_a_plain_match(small_creature):
     np.testing.assert_array_equal(lm.precise.vertex_map(), precise_map(prepare_shape(vs, fs),
                                                                         prepare_shape(vt, ft), corr.fmap).vertex_map())
     assert lm.p2p.shape == (len(vt),)
+
+
+def test_arap_input_level_returns_the_source_pose_in_source_units(small_creature):
+    from diffumatch.outputs.arap import arap_reconstruct_input
+
+    vs, fs = small_creature
+    # target: the same mesh rotated, moved, in other units, plus one unreferenced vertex
+    vt = np.vstack([vs @ _rotation(1.0, 0.2, -0.4).T * 100.0 + 7.0, [[500.0, 0.0, 0.0]]])
+    S, T = clean_mesh(vs, fs), clean_mesh(vt, fs)
+    src = InputMesh.from_arrays(S, vs, fs)
+    tgt = InputMesh.from_arrays(T, vt, fs)
+    pm = from_vertex_map(np.arange(S.n_verts), S.faces, S.n_verts)
+    out = arap_reconstruct_input(pm, src, tgt)
+    assert out.shape == (len(vt), 3)
+    np.testing.assert_allclose(out[:len(vs)], vs, atol=1e-9)
+    assert np.isfinite(out[-1]).all()

@@ -28,7 +28,7 @@ from .report import append_row, git_revision, machine_description, peak_rss_mb, 
 
 RECON_TABLE = ("outputs-recon", "Correspondence outputs: reconstruction in the source pose (issue 4)",
                ["dataset", "map", "guide", "pairs", "mean error / sqrt(area) x100", "flipped faces (mean)",
-                "degenerate faces (mean)", "date", "git", "machine", "command"])
+                "collapsed faces (mean)", "flipped + collapsed (mean)", "date", "git", "machine", "command"])
 SEAM_TABLE = ("outputs-seams", "Correspondence outputs: UV transfer across seams (issue 4)",
               ["pair", "layout", "transfer", "stretched faces %", "target faces", "date", "git", "machine",
                "command"])
@@ -207,7 +207,6 @@ def reconstruction_part(data_dir: str, n_pairs: int, cache_dir=None, log=print) 
             ("ours (ini-zoomout-resolvent)", "vertex"): from_vertex_map(corr.p2p, S.faces, S.n_verts),
             ("ours (ini-zoomout-resolvent)", "precise"): pm,
         }
-        scale = 1.0  # clean source verts have unit area: distances are already / sqrt(area)
         entry = {"source": s_name, "target": t_name}
         for (map_name, kind), pmap in guides.items():
             guide = pmap.points(S.verts)
@@ -216,14 +215,14 @@ def reconstruction_part(data_dir: str, n_pairs: int, cache_dir=None, log=print) 
             Y = solver.solve(guide, iterations=20)
             arap_times.append(time.perf_counter() - t0)
             for label, X in ((f"raw Pi X ({kind})", guide), (f"ARAP 20 it. ({kind})", Y)):
-                err = np.linalg.norm(X[lm_t] - S.verts[lm_s], axis=1).mean() / scale
+                # clean shapes have unit area: distances are already / sqrt(area)
+                err = np.linalg.norm(X[lm_t] - S.verts[lm_s], axis=1).mean()
                 flips, degen = flipped_faces(X, T.faces, ref_n)
                 rows.setdefault((map_name, label), []).append((err, flips, degen))
                 entry[f"{map_name} | {label}"] = {"error": err, "flipped": flips, "degenerate": degen}
         per_pair.append(entry)
-        log(f"  {s_name}->{t_name}: " + ", ".join(
-            f"{k.split(' (')[0]}|{lab}: {v['error'] * 100:.2f}/{v['flipped']}" for k, v in entry.items()
-            if isinstance(v, dict) for lab in [""]))
+        log(f"  {s_name}->{t_name}: " + "; ".join(
+            f"{k}: {100 * v['error']:.2f} ({v['flipped']} flips)" for k, v in entry.items() if isinstance(v, dict)))
     summary = {f"{m} | {g}": {"error_x100": 100 * float(np.mean([r[0] for r in v])),
                               "flipped_mean": float(np.mean([r[1] for r in v])),
                               "degenerate_mean": float(np.mean([r[2] for r in v])), "pairs": len(v)}
@@ -412,7 +411,8 @@ def _record(docs: str, res: dict) -> None:
         for key, v in rec["summary"].items():
             map_name, guide = key.split(" | ")
             append_row(md, RECON_TABLE, [rec["dataset"], map_name, guide, v["pairs"], f"{v['error_x100']:.2f}",
-                                         f"{v['flipped_mean']:.1f}", f"{v['degenerate_mean']:.1f}", *common])
+                                         f"{v['flipped_mean']:.1f}", f"{v['degenerate_mean']:.1f}",
+                                         f"{v['flipped_mean'] + v['degenerate_mean']:.1f}", *common])
     for name, s in res["seams"].items():
         layout = f"cylindrical, 4 sectors ({s['source islands']} islands)"
         for mode in ("naive", "seam-aware"):

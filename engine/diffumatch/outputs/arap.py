@@ -188,3 +188,33 @@ def flipped_faces(verts: np.ndarray, faces: np.ndarray, reference_normals: np.nd
     degenerate = area2 <= 2 * area_eps * extent ** 2
     flipped = ((n * reference_normals).sum(1) < 0) & ~degenerate
     return int(flipped.sum()), int(degenerate.sum())
+
+
+def arap_reconstruct_input(pmap, source, target, iterations: int = 20, data_weight: float = 1.0) -> np.ndarray:
+    """Input-level reconstruction: every input target vertex in the source's input space.
+
+    Args:
+        pmap: clean target vertex -> clean source triangle (:class:`~.precise.PreciseMap`).
+        source, target: :class:`~.transfer.InputMesh` (clean mesh + input arrays).
+    Returns:
+        (n_T_input, 3) positions in the source's input coordinates (its units and place).
+        Input target vertices that cleaning dropped follow their nearest kept vertex,
+        keeping their input offset (converted to the source's units).
+    """
+    guide = pmap.points(source.clean.verts)
+    Y = arap_reconstruct(target.clean.verts, target.clean.faces, guide, iterations, data_weight)
+    Y_in = source.clean.to_input_space(Y)
+    vmap = target.clean.vertex_map
+    kept = vmap >= 0
+    out = np.empty((vmap.shape[0], 3))
+    out[kept] = Y_in[vmap[kept]]
+    if not kept.all():
+        from scipy.spatial import cKDTree
+
+        kept_idx = np.flatnonzero(kept)
+        pts = np.asarray(target.verts, dtype=np.float64)
+        nearest = kept_idx[cKDTree(pts[kept_idx]).query(pts[~kept])[1]]
+        # target input units -> target normalised (= source normalised) -> source input units
+        units = target.clean.scale / source.clean.scale
+        out[~kept] = out[nearest] + (pts[~kept] - pts[nearest]) * units
+    return out

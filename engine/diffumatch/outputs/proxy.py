@@ -126,7 +126,7 @@ def mean_edge_length(verts: np.ndarray, faces: np.ndarray) -> float:
 
 def lift_map(full_source: CleanMesh, full_target: CleanMesh, proxy_source: PreparedShape,
              proxy_target: PreparedShape, proxy_pmap: PreciseMap, jump_factor: float = 4.0,
-             n_seeds: int = 4) -> PreciseMap:
+             n_seeds: int = 2) -> PreciseMap:
     """Lift a proxy precise map to the full meshes (steps 2-3 of the module docstring).
 
     Args:
@@ -135,6 +135,8 @@ def lift_map(full_source: CleanMesh, full_target: CleanMesh, proxy_source: Prepa
         proxy_pmap: proxy target vertex -> proxy source triangle.
         jump_factor: corner images farther apart than this many mean source-proxy edge
             lengths count as a discontinuity (the dominant corner's image is used).
+        n_seeds: nearest vertices whose triangles are tried in the 3D projections (2 keeps
+            the mean projection residual far below a proxy edge at half the cost of 4).
     Returns:
         PreciseMap: full clean target vertex -> triangle of ``full_source.faces``.
     """
