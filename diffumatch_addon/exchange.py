@@ -179,8 +179,15 @@ class Writer:
             self._undo.append(lambda n=name: obj.vertex_groups.remove(obj.vertex_groups[n]))
             w = weights[:, j]
             idx = np.flatnonzero(w > threshold)
-            for i, wi in zip(idx.tolist(), w[idx].tolist()):
-                vg.add((i,), wi, "REPLACE")
+            levels, inverse = np.unique(w[idx], return_inverse=True)
+            if len(levels) * 4 < len(idx):  # masks, few distinct weights: one call per weight
+                order = np.argsort(inverse, kind="stable")
+                bounds = np.searchsorted(inverse[order], np.arange(len(levels) + 1))
+                for k, level in enumerate(levels.tolist()):
+                    vg.add(idx[order[bounds[k]:bounds[k + 1]]].tolist(), level, "REPLACE")
+            else:
+                for i, wi in zip(idx.tolist(), w[idx].tolist()):
+                    vg.add((i,), wi, "REPLACE")
             made.append(name)
         if made:
             self.created.append(f"vertex groups {', '.join(made)} on '{obj.name}'")

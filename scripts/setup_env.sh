@@ -18,3 +18,20 @@ if [ ! -f "$stamp" ] || [ "$here/engine/pyproject.toml" -nt "$stamp" ]; then
   "$venv/bin/python" -m pip install -q -e "$here/engine[test]"
   touch "$stamp"
 fi
+
+# Blender for the extension's tests and demo: the PyPI bpy module in its own venv. bpy 4.2
+# (the oldest Blender the extension supports, an LTS) needs Python 3.11 exactly.
+# DIFFUMATCH_SKIP_BLENDER=1 skips it (the Blender tests then skip, except under CI).
+bvenv="${DIFFUMATCH_BLENDER_VENV:-$here/.venv-blender}"
+bpy_pin="bpy==4.2.23"
+if [ -z "${DIFFUMATCH_SKIP_BLENDER:-}" ] && [ ! -f "$bvenv/.bpy-installed-$bpy_pin" ]; then
+  bpy_base="${BLENDER_PYTHON_BASE:-$(command -v python3.11 || true)}"
+  if [ -z "$bpy_base" ]; then
+    echo "[setup] no python3.11 found: skipping the bpy module (set BLENDER_PYTHON_BASE)" >&2
+  else
+    echo "[setup] installing $bpy_pin into $bvenv (Python 3.11, ~370 MB)"
+    [ -x "$bvenv/bin/python" ] || "$bpy_base" -m venv "$bvenv"
+    "$bvenv/bin/python" -m pip install -q --disable-pip-version-check "$bpy_pin"
+    touch "$bvenv/.bpy-installed-$bpy_pin"
+  fi
+fi

@@ -93,3 +93,43 @@ def test_addon_in_blender(checks, name):
         pytest.fail(f"[{runtime}] case {name} did not run (exit {proc.returncode}):\n"
                     f"{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
     assert results[name]["ok"], f"[{runtime}] {results[name]['detail']}"
+
+
+def test_exchange_overhead_50k(tmp_path):
+    """Blender-side export + import for two 50k-vertex meshes (UV, colour, ARAP object): the issue asks <= 1 s.
+
+    Asserted with slack for a loaded CI machine; the measured numbers are in docs/BLENDER.md.
+    """
+    out = str(tmp_path / "bench.json")
+    r = run_in_blender("bpy", os.path.join(SCRIPTS, "bench_exchange.py"), [out], str(tmp_path), timeout=300)
+    assert r.returncode == 0 and os.path.exists(out), r.stdout[-2000:] + r.stderr[-2000:]
+    rep = json.load(open(out))
+    print(rep)
+    assert min(rep["vertices"]) >= 50000
+    assert rep["seconds"]["total_uv_color_arap"] < 2.0, rep
+
+
+def test_headless_batch(tmp_path):
+    """batch.py: match named objects of a .blend, save the result; exit code != 0 with a message on failure."""
+    if bpy_python() is None and not os.environ.get("CI"):
+        pytest.skip("no Python with the bpy module")
+    tmp = str(tmp_path)
+    env = blender_env(tmp)
+    scene, result = os.path.join(tmp, "scene.blend"), os.path.join(tmp, "result.blend")
+    r = subprocess.run([bpy_python(), os.path.join(ROOT, "scripts", "blender_demo.py"), "--", "scene", scene],
+                       capture_output=True, text=True, timeout=120, env=env)
+    assert r.returncode == 0, r.stderr[-2000:]
+    batch = [bpy_python(), os.path.join(ROOT, "diffumatch_addon", "batch.py"), "--blend", scene,
+             "--engine-python", sys.executable, "--method", "spatial-nearest"]
+    r = subprocess.run(batch + ["--source", "Suzanne", "--target", "Suzanne_posed", "--uv", "--colors", "--arap",
+                                "--out", result], capture_output=True, text=True, timeout=300, env=env)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    assert "created" in r.stdout and os.path.exists(result)
+    check = ("import bpy, sys; bpy.ops.wm.open_mainfile(filepath=sys.argv[1]); t = bpy.data.objects['Suzanne_posed']; "
+             "print('CHECK', 'DiffuMatch_UV' in t.data.uv_layers, 'DiffuMatch_Color' in t.data.color_attributes, "
+             "'Suzanne_in_Suzanne_posed_topology' in bpy.data.objects)")
+    r = subprocess.run([bpy_python(), "-c", check, result], capture_output=True, text=True, timeout=120, env=env)
+    assert "CHECK True True True" in r.stdout, r.stdout[-2000:] + r.stderr[-2000:]
+    r = subprocess.run(batch + ["--source", "Nope", "--target", "Suzanne_posed", "--uv"], capture_output=True,
+                       text=True, timeout=300, env=env)
+    assert r.returncode == 1 and "no source object named 'Nope'" in r.stderr, r.stdout[-2000:] + r.stderr[-2000:]
