@@ -370,7 +370,7 @@ class DIFFUMATCH_OT_match_selected(bpy.types.Operator):
             job.cleanup()
             job.engine.cancelled = True
             return self._fail("cancelled; the scene is unchanged")
-        if event.type != "TIMER" or event.timer is not self._timer:
+        if event.type != "TIMER":
             return {"PASS_THROUGH"}
         eng = job.engine
         eng.poll()
