@@ -45,7 +45,7 @@ class MatchSettings:
     k_final: int = 150         # ZoomOut target size
     zoomout_step: int = 5      # basis increment per ZoomOut iteration (see docs/BENCHMARKS.md)
     lam_laplacian: float = 1e-3
-    lam_resolvent: float = 100.0
+    lam_resolvent: float = 1.0     # reference 100; tuned on FAUST training pairs (docs/BENCHMARKS.md)
     resolvent_gamma: float = 0.5
     lam_diffmask: float = 1.0      # paper supplement: lambda = 1 for Ini + Zoomout with our mask
     mask_sigma: float = 1.0        # distillation noise level s
