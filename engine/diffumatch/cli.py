@@ -63,11 +63,13 @@ def cmd_bench(args) -> int:
     from .bench.run import run_benchmark
 
     ds_name = os.path.basename(os.path.abspath(args.data).rstrip("/"))
-    suffix = f"-limit{args.limit}" if args.limit else ""
+    suffix = (f"@{args.tag}" if args.tag else "") + (f"-limit{args.limit}" if args.limit else "")
     out = args.out or os.path.join("bench_out", f"{ds_name}__{args.method}{suffix}")
     summary = run_benchmark(args.data, args.method, out, protocol=args.pairs, limit=args.limit,
                             settings=_settings(args), cache_dir=args.cache, resume=args.resume,
                             show_progress=not args.quiet)
+    if args.tag:  # a variant of the method (another prior, an ablation): its own row and summary file
+        summary["method"] = f"{args.method}@{args.tag}"
     summary["command"] = "diffumatch " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     write_json(os.path.join(out, "summary.json"), summary)
     print(f"{summary['dataset']} {summary['method']} ({summary['protocol']}, {summary['n_pairs']} pairs): "
@@ -75,7 +77,7 @@ def cmd_bench(args) -> int:
     if args.docs:
         append_accuracy_row(os.path.join(args.docs, "BENCHMARKS.md"), summary, summary["command"])
         write_json(os.path.join(args.docs, "bench", f"{summary['dataset']}__{args.method}{suffix}.json"),
-                   {k: v for k, v in summary.items() if k not in ("pck",)} | {"pck": summary["pck"]})
+                   summary)
         print(f"  recorded in {os.path.join(args.docs, 'BENCHMARKS.md')}")
     return 0
 
@@ -180,6 +182,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--out", default=None, help="output folder (pairs.jsonl, summary.json, pck.png)")
     b.add_argument("--docs", default="docs", help="folder of BENCHMARKS.md and bench/*.json ('' to skip)")
     b.add_argument("--resume", action="store_true", help="skip pairs already in OUT/pairs.jsonl")
+    b.add_argument("--tag", default=None, help="label of a variant (e.g. another prior): method@TAG in reports")
     common(b)
     b.set_defaults(func=cmd_bench)
 

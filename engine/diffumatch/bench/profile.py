@@ -21,6 +21,40 @@ TIMING_TABLE = ("timings", "Timings per shape / pair",
                 ["dataset", "what", "median s", "max s", "n", "peak RSS MB", "date", "git", "machine", "command"])
 
 
+def _fast_mode_timings(names, meshes, shapes, settings) -> dict:
+    """Distillation and fast-mode timings (needs the prior's weights; empty dict without them)."""
+    import torch
+
+    from ..distill import distill_mask
+    from ..prior.weights import load_prior
+
+    try:
+        prior = load_prior(settings.prior_path)
+    except FileNotFoundError:
+        return {}
+    C = torch.rand(settings.k_init, settings.k_init, generator=torch.Generator().manual_seed(0))
+    distill_mask(prior, C)  # warm-up
+    dist = []
+    for _ in range(20):
+        t0 = time.perf_counter()
+        distill_mask(prior, C, settings.mask_sigma, settings.mask_samples)
+        dist.append(time.perf_counter() - t0)
+    cached_t, scratch_t = [], []
+    for a, b in zip(names[:-1], names[1:]):
+        t0 = time.perf_counter()
+        match(shapes[a], shapes[b], "ini-zoomout-diffmask", settings, prior=prior)
+        cached_t.append(time.perf_counter() - t0)
+        with tempfile.TemporaryDirectory() as cache:
+            t0 = time.perf_counter()
+            S = prepare_shape(*meshes[a], cache_dir=cache)
+            T = prepare_shape(*meshes[b], cache_dir=cache)
+            match(S, T, "ini-zoomout-diffmask", settings, prior=prior)
+            scratch_t.append(time.perf_counter() - t0)
+    return {f"mask distillation (N={settings.mask_samples}, one 30x30 map)": dist,
+            "fast mode match (bases cached)": cached_t,
+            "fast mode match (bases from scratch)": scratch_t}
+
+
 def profile_timings(data_dir: str, n_shapes: int = 5, docs: str | None = "docs",
                     settings: MatchSettings | None = None) -> dict:
     """Time the stages on the first ``n_shapes`` shapes of the dataset's protocol and record them."""
@@ -63,6 +97,7 @@ def profile_timings(data_dir: str, n_shapes: int = 5, docs: str | None = "docs",
         f"ZoomOut {settings.k_init}->{settings.k_final} step {settings.zoomout_step}": zo,
         "ini-zoomout-resolvent match (bases cached)": total,
     }
+    rows.update(_fast_mode_timings(names, meshes, shapes, settings))
     result = {"dataset": ds.name, "machine": machine_description(), "date": today(),
               "git_rev": git_revision(os.path.dirname(os.path.abspath(__file__))), "peak_rss_mb": peak_rss_mb(),
               "timings": {k: {"median": statistics.median(v), "max": max(v), "n": len(v)} for k, v in rows.items()}}
