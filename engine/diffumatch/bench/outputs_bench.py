@@ -98,7 +98,7 @@ def subdivided_creature(n_lat: int = 400, n_lon: int = 500):
 def render_checker(path: str, panels: list, size: int = 320, checks: int = 16, title: str = "") -> None:
     """Save a PNG with one panel per (label, verts (n, 3), faces (m, 3), corner_uvs (m, 3, 2)).
 
-    A vectorised software rasteriser: orthographic view along -z... (x right, y up),
+    A vectorised software rasteriser: orthographic view down the -z axis (x right, y up),
     z-buffer, a checker of ``checks`` squares per UV unit, Lambert shading.
     """
     import matplotlib
