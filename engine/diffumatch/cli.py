@@ -21,6 +21,7 @@ def _settings(args):
         s.lam_laplacian = s.lam_resolvent = s.lam_diffmask = args.lam
     if getattr(args, "prior", None):
         s.prior_path = args.prior
+    s.align = args.align
     return s
 
 
@@ -55,6 +56,13 @@ def cmd_match(args) -> int:
     used = np.unique(p2p).size
     print(f"  source vertices hit: {used} ({100 * used / src.n_verts:.1f}%)")
     print(f"  time: prepare {t_prep:.2f}s, match {corr.timings['total']:.2f}s, total {total:.2f}s")
+    if args.align == "auto":
+        from scipy.spatial.transform import Rotation
+
+        rv = Rotation.from_matrix(corr.rotation).as_rotvec(degrees=True)
+        print(f"  alignment: source rotated by {np.linalg.norm(rv):.1f} deg about {np.round(rv / max(np.linalg.norm(rv), 1e-9), 3)}")
+    verdict = "orientation-preserving" if corr.orientation > 0 else "MIRRORED (orientation-reversing)"
+    print(f"  orientation score {corr.orientation:+.2f}: {verdict}")
     return 0
 
 
@@ -63,21 +71,22 @@ def cmd_bench(args) -> int:
     from .bench.run import run_benchmark
 
     ds_name = os.path.basename(os.path.abspath(args.data).rstrip("/"))
-    suffix = (f"@{args.tag}" if args.tag else "") + (f"-limit{args.limit}" if args.limit else "")
-    out = args.out or os.path.join("bench_out", f"{ds_name}__{args.method}{suffix}")
+    # a variant of the method (rotated targets, another prior or an ablation) gets its own
+    # row label and summary file: METHOD[-rotated][@TAG], plus -limitN for partial runs
+    label = args.method + ("-rotated" if args.rotate_target is not None else "") + (f"@{args.tag}" if args.tag else "")
+    suffix = f"-limit{args.limit}" if args.limit else ""
+    out = args.out or os.path.join("bench_out", f"{ds_name}__{label}{suffix}")
     summary = run_benchmark(args.data, args.method, out, protocol=args.pairs, limit=args.limit,
                             settings=_settings(args), cache_dir=args.cache, resume=args.resume,
-                            show_progress=not args.quiet)
-    if args.tag:  # a variant of the method (another prior, an ablation): its own row and summary file
-        summary["method"] = f"{args.method}@{args.tag}"
+                            show_progress=not args.quiet, rotate_target=args.rotate_target)
+    summary["method"] = label
     summary["command"] = "diffumatch " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     write_json(os.path.join(out, "summary.json"), summary)
-    print(f"{summary['dataset']} {summary['method']} ({summary['protocol']}, {summary['n_pairs']} pairs): "
+    print(f"{summary['dataset']} {label} ({summary['protocol']}, {summary['n_pairs']} pairs): "
           f"mean error x100 = {summary['mean_error_x100']:.2f}, median {summary['median_seconds_per_pair']:.2f} s/pair")
     if args.docs:
         append_accuracy_row(os.path.join(args.docs, "BENCHMARKS.md"), summary, summary["command"])
-        write_json(os.path.join(args.docs, "bench", f"{summary['dataset']}__{args.method}{suffix}.json"),
-                   summary)
+        write_json(os.path.join(args.docs, "bench", f"{summary['dataset']}__{label}{suffix}.json"), summary)
         print(f"  recorded in {os.path.join(args.docs, 'BENCHMARKS.md')}")
     return 0
 
@@ -156,7 +165,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="diffumatch", description="Zero-shot dense shape correspondence.")
     sub = p.add_subparsers(dest="command", required=True)
 
-    def common(sp):
+    def common(sp, align_default="none"):
         sp.add_argument("--seed", type=int, default=0, help="seed of the random feature extractor")
         sp.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
         sp.add_argument("--cache", default=None, help="cache folder (default $DIFFUMATCH_CACHE or ~/.cache/diffumatch)")
@@ -164,14 +173,16 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--lam", type=float, default=None, help="mask weight lambda (overrides the method default)")
         sp.add_argument("--prior", default=None, help="denoiser weights (.safetensors) for fast/full modes")
         sp.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+        sp.add_argument("--align", default=align_default, choices=["auto", "none"],
+                        help=f"rigid pre-alignment of the source (default {align_default})")
 
     modes = sorted(set(METHODS) | set(MODE_ALIASES))
     m = sub.add_parser("match", help="match two mesh files")
     m.add_argument("source")
     m.add_argument("target")
     m.add_argument("-o", "--output", required=True, help="output .npz (p2p: target -> source, fmap)")
-    m.add_argument("--mode", default="resolvent", choices=modes)
-    common(m)
+    m.add_argument("--mode", default="fast", choices=modes)
+    common(m, align_default="auto")
     m.set_defaults(func=cmd_match)
 
     b = sub.add_parser("bench", help="benchmark a method on a dataset folder")
@@ -182,6 +193,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--out", default=None, help="output folder (pairs.jsonl, summary.json, pck.png)")
     b.add_argument("--docs", default="docs", help="folder of BENCHMARKS.md and bench/*.json ('' to skip)")
     b.add_argument("--resume", action="store_true", help="skip pairs already in OUT/pairs.jsonl")
+    b.add_argument("--rotate-target", type=int, default=None, metavar="SEED",
+                   help="rotate each target by a random rotation (uniform on SO(3)) before matching")
     b.add_argument("--tag", default=None, help="label of a variant (e.g. another prior): method@TAG in reports")
     common(b)
     b.set_defaults(func=cmd_bench)

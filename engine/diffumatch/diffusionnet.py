@@ -109,6 +109,14 @@ class DiffusionNet(nn.Module):
         return self.last(h)
 
 
+def xyz_features(shape, device="cpu", rotation=None) -> torch.Tensor:
+    """(n, 3) XYZ input features of a PreparedShape, optionally rotated (``x -> R x``, R (3, 3))."""
+    x = shape.torch_ops(device)["verts"]
+    if rotation is not None:
+        x = x @ torch.as_tensor(rotation.T, dtype=x.dtype, device=x.device)
+    return x
+
+
 def seeded_diffusionnet(seed: int, **kwargs) -> DiffusionNet:
     """A freshly initialised DiffusionNet whose weights depend only on ``seed``."""
     gen_state = torch.random.get_rng_state()

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from . import fmaps
-from .diffusionnet import seeded_diffusionnet
+from .diffusionnet import seeded_diffusionnet, xyz_features
 from .spectral import PreparedShape
 
 
@@ -52,6 +52,7 @@ class MatchSettings:
     mask_samples: int = 100        # N noisy copies per distillation
     prior_path: str | None = None  # safetensors of the denoiser (None: the shipped weights)
     zero_shot: "ZeroShotSettings" = field(default_factory=lambda: _zero_shot_defaults())
+    align: str = "none"            # "auto": estimate a rigid source rotation first (align.py)
     net_width: int = 128
     net_blocks: int = 4
     net_out: int = 128
@@ -70,6 +71,8 @@ class Correspondence:
         fmap_init: (k_init, k_init) map before refinement, or empty.
         method: name of the method that produced it.
         timings: seconds per stage.
+        rotation: (3, 3) rotation applied to the source's XYZ features (identity unless aligned).
+        orientation: orientation score of the map (> 0 preserving, < 0 mirrored; align.py).
     """
 
     p2p: np.ndarray
@@ -77,12 +80,13 @@ class Correspondence:
     fmap_init: np.ndarray
     method: str
     timings: dict = field(default_factory=dict)
+    rotation: np.ndarray = field(default_factory=lambda: np.eye(3))
+    orientation: float = float("nan")
 
 
-def _descriptors(shape: PreparedShape, net, device) -> torch.Tensor:
-    ops = shape.torch_ops(device)
+def _descriptors(shape: PreparedShape, net, device, rotation=None) -> torch.Tensor:
     with torch.no_grad():
-        return net(ops["verts"], ops)
+        return net(xyz_features(shape, device, rotation), shape.torch_ops(device))
 
 
 def _check_cancel(should_cancel):
@@ -108,16 +112,17 @@ def _axiomatic_mask(kind: str, source: PreparedShape, target: PreparedShape, s: 
     raise ValueError(kind)
 
 
-def descriptor_coefficients(source: PreparedShape, target: PreparedShape, settings: MatchSettings):
+def descriptor_coefficients(source: PreparedShape, target: PreparedShape, settings: MatchSettings,
+                            source_rotation: np.ndarray | None = None):
     """Random-weight DiffusionNet on XYZ -> spectral coefficients (k_init, d) on both shapes."""
     s, dev = settings, settings.device
     net = seeded_diffusionnet(s.seed, in_channels=3, out_channels=s.net_out, width=s.net_width,
                               n_blocks=s.net_blocks, k_eig=s.net_k_eig).to(dev).eval()
     k = s.k_init
     out = []
-    for shape in (source, target):
+    for shape, rot in ((source, source_rotation), (target, None)):
         ops = shape.torch_ops(dev)
-        out.append(fmaps.spectral_coefficients(ops["evecs"][:, :k], ops["mass"], _descriptors(shape, net, dev)))
+        out.append(fmaps.spectral_coefficients(ops["evecs"][:, :k], ops["mass"], _descriptors(shape, net, dev, rot)))
     return out
 
 
@@ -140,12 +145,13 @@ def initial_map(mask_kind: str, A_s: torch.Tensor, A_t: torch.Tensor, source: Pr
 
 
 def ini_zoomout(source: PreparedShape, target: PreparedShape, mask_kind: str, settings: MatchSettings,
-                progress: ProgressFn | None = None, should_cancel=None, prior=None) -> Correspondence:
+                progress: ProgressFn | None = None, should_cancel=None, prior=None,
+                source_rotation: np.ndarray | None = None) -> Correspondence:
     """Random-weight DiffusionNet descriptors -> masked 30x30 solve -> ZoomOut -> point map."""
     s, dev = settings, settings.device
     timings = {}
     t0 = time.perf_counter()
-    A_s, A_t = descriptor_coefficients(source, target, s)
+    A_s, A_t = descriptor_coefficients(source, target, s, source_rotation)
     timings["descriptors"] = time.perf_counter() - t0
     _check_cancel(should_cancel)
     if progress:
@@ -172,7 +178,8 @@ def ini_zoomout(source: PreparedShape, target: PreparedShape, mask_kind: str, se
 
 
 def zero_shot(source: PreparedShape, target: PreparedShape, settings: MatchSettings, prior,
-              progress: ProgressFn | None = None, should_cancel=None) -> Correspondence:
+              progress: ProgressFn | None = None, should_cancel=None,
+              source_rotation: np.ndarray | None = None) -> Correspondence:
     """Full DiffuMatch: per-pair optimisation (:mod:`.zeroshot`), then ZoomOut to k_final."""
     from .zeroshot import optimise_pair
 
@@ -183,7 +190,7 @@ def zero_shot(source: PreparedShape, target: PreparedShape, settings: MatchSetti
         if progress:
             progress("optimise", 0.9 * i / n)
 
-    res = optimise_pair(source, target, prior, zs, step_progress, should_cancel)
+    res = optimise_pair(source, target, prior, zs, step_progress, should_cancel, source_rotation)
     ops_s, ops_t = source.torch_ops(settings.device), target.torch_ops(settings.device)
     t0 = time.perf_counter()
 
@@ -233,11 +240,27 @@ def match(source: PreparedShape, target: PreparedShape, method: str = "ini-zoomo
             from .prior.weights import load_prior
 
             prior = load_prior(settings.prior_path, settings.device)
+        rotation, t_align = None, 0.0
+        if settings.align == "auto":
+            from .align import estimate_rotation
+
+            t1 = time.perf_counter()
+            rotation = estimate_rotation(source, target, prior, settings.seed, device=settings.device).rotation
+            t_align = time.perf_counter() - t1
+            if progress:
+                progress("align", 0.1)
+        elif settings.align != "none":
+            raise ValueError(f"align must be 'auto' or 'none', not '{settings.align}'")
         if method == "diffumatch":
-            out = zero_shot(source, target, settings, prior, progress, should_cancel)
+            out = zero_shot(source, target, settings, prior, progress, should_cancel, rotation)
         else:
             out = ini_zoomout(source, target, method[len("ini-zoomout-"):], settings, progress, should_cancel,
-                              prior)
+                              prior, rotation)
+        if rotation is not None:
+            out.rotation, out.timings["align"] = rotation, t_align
+        from .align import orientation_score
+
+        out.orientation = orientation_score(source, target, out.p2p)
     else:
         raise ValueError(f"unknown method '{method}'; choose from {', '.join(METHODS)}")
     out.timings["total"] = time.perf_counter() - t0

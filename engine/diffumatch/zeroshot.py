@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from . import fmaps
-from .diffusionnet import seeded_diffusionnet
+from .diffusionnet import seeded_diffusionnet, xyz_features
 from .distill import distill_mask
 from .spectral import PreparedShape
 
@@ -70,8 +70,8 @@ def _proper_map(C_reg: torch.Tensor, ops_src, ops_tgt, k_end: int, step: int) ->
 
 
 def optimise_pair(source: PreparedShape, target: PreparedShape, prior, settings: ZeroShotSettings,
-                  progress: Callable | None = None, should_cancel: Callable[[], bool] | None = None
-                  ) -> ZeroShotResult:
+                  progress: Callable | None = None, should_cancel: Callable[[], bool] | None = None,
+                  source_rotation: np.ndarray | None = None) -> ZeroShotResult:
     """Run the per-pair optimisation; returns the final descriptors' coefficients and map.
 
     progress(step, total, losses: dict) is called every step; should_cancel() is polled
@@ -87,6 +87,7 @@ def optimise_pair(source: PreparedShape, target: PreparedShape, prior, settings:
     opt = torch.optim.Adam(net.parameters(), lr=s.lr)
     gen = torch.Generator(device=dev).manual_seed(s.seed)
     ops_s, ops_t = source.torch_ops(dev), target.torch_ops(dev)
+    x_s, x_t = xyz_features(source, dev, source_rotation), xyz_features(target, dev)
     k = s.k
     prof = {"descriptors": 0.0, "backward": 0.0, "masks": 0.0, "proper_zoomout": 0.0, "sds": 0.0}
     history = []
@@ -97,7 +98,7 @@ def optimise_pair(source: PreparedShape, target: PreparedShape, prior, settings:
         if should_cancel is not None and should_cancel():
             raise Cancelled("zero-shot optimisation was cancelled")
         t0 = time.perf_counter()
-        F_s, F_t = net(ops_s["verts"], ops_s), net(ops_t["verts"], ops_t)
+        F_s, F_t = net(x_s, ops_s), net(x_t, ops_t)
         A_s = fmaps.spectral_coefficients(ops_s["evecs"][:, :k], ops_s["mass"], F_s)
         A_t = fmaps.spectral_coefficients(ops_t["evecs"][:, :k], ops_t["mass"], F_t)
         C_raw = torch.stack([fmaps.solve_masked_fmap(A_s, A_t), fmaps.solve_masked_fmap(A_t, A_s)])  # 12, 21
@@ -145,7 +146,7 @@ def optimise_pair(source: PreparedShape, target: PreparedShape, prior, settings:
             progress(it + 1, s.iterations, losses)
     net.eval()
     with torch.no_grad():
-        F_s, F_t = net(ops_s["verts"], ops_s), net(ops_t["verts"], ops_t)
+        F_s, F_t = net(x_s, ops_s), net(x_t, ops_t)
         A_s = fmaps.spectral_coefficients(ops_s["evecs"][:, :k], ops_s["mass"], F_s)
         A_t = fmaps.spectral_coefficients(ops_t["evecs"][:, :k], ops_t["mass"], F_t)
         C_raw = fmaps.solve_masked_fmap(A_s, A_t)

@@ -18,10 +18,32 @@ from .report import git_revision, machine_description, peak_rss_mb, plot_pck, to
 PCK_THRESHOLDS = np.linspace(0.0, 0.25, 101)
 
 
+def random_rotation(seed: int, index: int) -> np.ndarray:
+    """(3, 3) uniform random rotation on SO(3) for pair ``index`` of a run seeded ``seed``."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.random(random_state=np.random.default_rng([seed, index])).as_matrix()
+
+
+def rotated_copy(path: str, rotation: np.ndarray, cache_dir: str | None):
+    """The mesh file rotated by ``rotation`` (about the origin), prepared (own cache entry)."""
+    from ..mesh import load_mesh
+    from ..spectral import prepare_shape
+
+    verts, faces = load_mesh(path)
+    return prepare_shape(verts @ rotation.T, faces, cache_dir=cache_dir,
+                         name=os.path.splitext(os.path.basename(path))[0] + "-rotated")
+
+
 def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None = None,
                   limit: int | None = None, settings: MatchSettings | None = None,
-                  cache_dir: str | None = None, resume: bool = False, show_progress: bool = True) -> dict:
+                  cache_dir: str | None = None, resume: bool = False, show_progress: bool = True,
+                  rotate_target: int | None = None) -> dict:
     """Match every pair, write ``out_dir/pairs.jsonl``, ``summary.json`` and ``pck.png``.
+
+    ``rotate_target``: a seed; each pair's target is rotated by a uniform random rotation
+    (seeded by the seed and the pair's index) before matching. Geodesic errors do not
+    depend on it (intrinsic), so the protocol is unchanged.
 
     ``seconds`` per pair is the matching time with both shapes already prepared
     (bases come from the cache after a shape's first use; preparation is timed separately).
@@ -64,6 +86,8 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
                 records.append(rec)
                 continue
             S, T = shape(src), shape(tgt)
+            if rotate_target is not None:
+                T = rotated_copy(ds.shapes[tgt], random_rotation(rotate_target, len(records)), cache_dir)
             t0 = time.perf_counter()
             corr = match(S, T, method, settings, prior=prior)
             seconds = time.perf_counter() - t0
@@ -71,6 +95,7 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
             vts_s, vts_t = ds.vts(src), ds.vts(tgt)
             errs = geodesic_errors(p2p, vts_s, vts_t, geodesic_table(ds.shapes[src], vts_s, cache_dir))
             rec = {"source": src, "target": tgt, "error_x100": float(errs.mean() * 100), "seconds": seconds,
+                   "orientation": corr.orientation,
                    "timings": {k: round(v, 4) for k, v in corr.timings.items()},
                    "pck": pck_curve(errs, PCK_THRESHOLDS).round(4).tolist()}
             out.write(json.dumps(rec) + "\n")
@@ -86,7 +111,7 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
         "median_prepare_seconds": float(statistics.median(prep_seconds.values())) if prep_seconds else 0.0,
         "peak_rss_mb": peak_rss_mb(), "machine": machine_description(), "date": today(),
         "git_rev": git_revision(os.path.dirname(os.path.abspath(__file__))),
-        "settings": dataclasses.asdict(settings), "pck_thresholds": PCK_THRESHOLDS.round(5).tolist(),
+        "settings": dataclasses.asdict(settings), "rotate_target": rotate_target, "pck_thresholds": PCK_THRESHOLDS.round(5).tolist(),
         "pck": pck.round(4).tolist(),
     }
     write_json(os.path.join(out_dir, "summary.json"), summary)

@@ -1,0 +1,152 @@
+"""Rigid pre-alignment and the orientation (mirror) check, without ground truth.
+
+The zero-shot pipelines feed XYZ coordinates to DiffusionNet, so they assume the
+two shapes share an orientation. :func:`estimate_rotation` finds a rotation R of
+the source such that ``R @ x_source`` is expressed in the target's frame:
+
+1. candidates: the 24 proper rotations that map the source's principal axes onto
+   the target's (axis permutations x sign flips with det = +1);
+2. each candidate is scored by the pipeline itself: the properness residual
+   ``||C_raw - C_proper||^2 / ||C_raw||^2`` of a cheap map (small random
+   DiffusionNet, raw 30x30 map, masked solve, ZoomOut 30->40). A map that is
+   consistent with some point map has a small residual;
+3. the best candidates are refined by a rigid Procrustes fit through their map
+   (ICP-like, a few rounds) and re-scored.
+
+:func:`orientation_score` tells an orientation-preserving map (> 0) from a mirrored
+one (< 0) by the sign of mapped triangle normals against the source's normals.
+"""
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from . import fmaps
+from .diffusionnet import seeded_diffusionnet, xyz_features
+from .spectral import PreparedShape, vertex_normals
+
+
+@dataclass
+class Alignment:
+    """rotation (3, 3): apply to source coordinates; score: residual of the chosen candidate;
+    scores: residual of every initial candidate; refined: whether Procrustes changed it."""
+
+    rotation: np.ndarray
+    score: float
+    scores: list
+    n_candidates: int
+
+
+def principal_axes(shape: PreparedShape) -> np.ndarray:
+    """(3, 3) area-weighted principal axes as columns (largest variance first), det +1."""
+    x = shape.verts - (shape.mass[:, None] * shape.verts).sum(0) / shape.mass.sum()
+    cov = (shape.mass[:, None] * x).T @ x
+    w, v = np.linalg.eigh(cov)
+    v = v[:, ::-1]
+    if np.linalg.det(v) < 0:
+        v[:, 2] *= -1
+    return v
+
+
+def candidate_rotations(source: PreparedShape, target: PreparedShape) -> list[np.ndarray]:
+    """The 24 proper rotations taking source principal axes onto (permuted, signed) target axes."""
+    Vs, Vt = principal_axes(source), principal_axes(target)
+    out = []
+    for perm in itertools.permutations(range(3)):
+        P = np.eye(3)[list(perm)]
+        for signs in itertools.product((1.0, -1.0), repeat=3):
+            Q = np.diag(signs) @ P
+            if np.linalg.det(Q) < 0:
+                continue
+            out.append(Vt @ Q @ Vs.T)
+    return out
+
+
+def _coefficients(net, shape: PreparedShape, k: int, rotation: np.ndarray | None, device):
+    ops = shape.torch_ops(device)
+    with torch.no_grad():
+        feats = net(xyz_features(shape, device, rotation), ops)
+    return fmaps.spectral_coefficients(ops["evecs"][:, :k], ops["mass"], feats)
+
+
+def _scored_map(A_s, A_t, source, target, prior, k, k_proper, device):
+    """(residual, p2p (n_T,) of the proper map) for one candidate's descriptor coefficients."""
+    C_raw = fmaps.solve_masked_fmap(A_s, A_t)
+    if prior is not None:
+        from .distill import distill_mask
+
+        mask = distill_mask(prior, C_raw.abs(), n_samples=32, generator=torch.Generator().manual_seed(0))
+        lam = 1.0
+    else:
+        ev_s = torch.as_tensor(source.evals[:k], dtype=torch.float32, device=device)
+        ev_t = torch.as_tensor(target.evals[:k], dtype=torch.float32, device=device)
+        mask, lam = fmaps.resolvent_mask(ev_s, ev_t), 1.0
+    C_reg = fmaps.solve_masked_fmap(A_s, A_t, mask, lam)
+    ops_s, ops_t = source.torch_ops(device), target.torch_ops(device)
+    C_prop, p2p = fmaps.zoomout(C_reg, ops_s["evecs"][:, :k_proper], ops_t["evecs"][:, :k_proper],
+                                ops_t["mass"], k_proper, step=5)
+    res = float(((C_raw - C_prop[:k, :k]) ** 2).sum() / (C_raw ** 2).sum().clamp_min(1e-12))
+    return res, p2p.cpu().numpy()
+
+
+def procrustes_rotation(src_pts: np.ndarray, tgt_pts: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """(3, 3) proper rotation R minimising sum_i w_i |R s_i - t_i|^2 (centred, Kabsch)."""
+    w = weights / weights.sum()
+    s = src_pts - (w[:, None] * src_pts).sum(0)
+    t = tgt_pts - (w[:, None] * tgt_pts).sum(0)
+    U, _, Vt = np.linalg.svd((w[:, None] * t).T @ s)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    return U @ D @ Vt
+
+
+def estimate_rotation(source: PreparedShape, target: PreparedShape, prior=None, seed: int = 0,
+                      k: int = 30, k_proper: int = 40, n_refine: int = 3, refine_rounds: int = 2,
+                      device: str = "cpu") -> Alignment:
+    """Choose the source rotation that makes the cheap map most proper (see module doc)."""
+    net = seeded_diffusionnet(seed, out_channels=64, width=32, n_blocks=2, k_eig=64).to(device).eval()
+    A_t = _coefficients(net, target, k, None, device)
+
+    def score(R):
+        return _scored_map(_coefficients(net, source, k, R, device), A_t, source, target, prior, k, k_proper,
+                           device)
+
+    cands = candidate_rotations(source, target)
+    scored = [(score(R), R) for R in cands]
+    order = np.argsort([s[0][0] for s in scored])
+    best_res, best_R = np.inf, np.eye(3)
+    for idx in order[:n_refine]:
+        (res, p2p), R = scored[idx]
+        for _ in range(refine_rounds):  # ICP-like: rigid fit through the candidate's own map
+            R_new = procrustes_rotation(source.verts[p2p], target.verts, target.mass)
+            res_new, p2p_new = score(R_new)
+            if res_new >= res:
+                break
+            res, p2p, R = res_new, p2p_new, R_new
+        if res < best_res:
+            best_res, best_R = res, R
+    return Alignment(best_R, best_res, [s[0][0] for s in scored], len(cands))
+
+
+def orientation_score(source: PreparedShape, target: PreparedShape, p2p: np.ndarray) -> float:
+    """Area-weighted mean cosine between mapped target triangles' normals and source normals.
+
+    For each target face (a, b, c), the image triangle (p2p[a], p2p[b], p2p[c]) on the
+    source has a normal; an orientation-preserving map keeps it along the source's
+    outward normal there (score > 0), a mirrored map flips it (score < 0).
+    Needs consistently oriented meshes. Returns a value in [-1, 1].
+    """
+    f = target.faces
+    img = source.verts[p2p[f]]  # (m, 3, 3)
+    n_img = np.cross(img[:, 1] - img[:, 0], img[:, 2] - img[:, 0])
+    ns = vertex_normals(source.verts, source.faces)[p2p[f]].sum(1)
+    dots = (n_img * ns).sum(1)
+    norm = np.linalg.norm(n_img, axis=1) * np.linalg.norm(ns, axis=1)
+    valid = norm > 1e-20
+    if not valid.any():
+        return 0.0
+    cos = dots[valid] / norm[valid]
+    w = np.linalg.norm(n_img, axis=1)[valid]  # image area weight: collapsed images say nothing
+    return float((w * cos).sum() / max(w.sum(), 1e-20))

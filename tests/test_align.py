@@ -1,0 +1,41 @@
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from diffumatch import prepare_shape
+from diffumatch.align import candidate_rotations, estimate_rotation, orientation_score, procrustes_rotation
+
+
+def _angle_deg(A, B):
+    return np.degrees(np.arccos(np.clip((np.trace(A.T @ B) - 1) / 2, -1, 1)))
+
+
+def test_rotated_copy_recovers_the_rotation(creature):
+    v, f = creature
+    R = Rotation.from_euler("xyz", [50, -120, 25], degrees=True).as_matrix()
+    src, tgt = prepare_shape(v, f), prepare_shape(v @ R.T, f)
+    al = estimate_rotation(src, tgt)
+    assert al.n_candidates == 24
+    assert _angle_deg(al.rotation, R) < 3.0
+
+
+def test_candidates_are_proper_rotations(small_creature):
+    s = prepare_shape(*small_creature)
+    for R in candidate_rotations(s, s):
+        assert np.allclose(R @ R.T, np.eye(3), atol=1e-9) and np.isclose(np.linalg.det(R), 1.0)
+
+
+def test_procrustes_is_exact_on_a_rigid_copy():
+    rng = np.random.default_rng(0)
+    pts = rng.standard_normal((50, 3))
+    R = Rotation.random(random_state=1).as_matrix()
+    assert np.allclose(procrustes_rotation(pts, pts @ R.T + 2.0, np.ones(50)), R, atol=1e-10)
+
+
+def test_mirrored_copy_is_detected_as_mirrored(small_creature):
+    v, f = small_creature
+    src = prepare_shape(v, f)
+    # mirror x; flip the faces so that the copy is still outward-oriented
+    mir = prepare_shape(v * np.array([-1.0, 1.0, 1.0]), f[:, ::-1])
+    ident = np.arange(len(v))
+    assert orientation_score(src, src, ident) > 0.9
+    assert orientation_score(src, mir, ident) < -0.9  # vertex i <-> mirrored vertex i reverses orientation
