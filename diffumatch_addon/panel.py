@@ -11,6 +11,17 @@ def _pair(context):
     return (sources[0] if len(sources) == 1 else None), target, sources
 
 
+def _layer_row(box, settings, toggle, prop, mesh, collection, label):
+    """A toggle + layer picker row; the picker searches the source mesh's layers when there is one."""
+    row = box.row(align=True)
+    row.prop(settings, toggle, text="")
+    if mesh is not None:
+        row.prop_search(settings, prop, mesh, collection, text=label)
+    else:
+        row.prop(settings, prop, text=label)
+    row.active = getattr(settings, toggle)
+
+
 class DIFFUMATCH_PT_main(bpy.types.Panel):
     bl_label = "DiffuMatch"
     bl_space_type = "VIEW_3D"
@@ -32,20 +43,8 @@ class DIFFUMATCH_PT_main(bpy.types.Panel):
         box = layout.box()
         box.label(text="Transfer to target")
         smesh = source.data if source is not None and source.type == "MESH" else None
-        row = box.row(align=True)
-        row.prop(s, "transfer_uv", text="")
-        if smesh is not None:
-            row.prop_search(s, "uv_map", smesh, "uv_layers", text="UV Map")
-        else:
-            row.prop(s, "uv_map", text="UV Map")
-        row.active = s.transfer_uv
-        row = box.row(align=True)
-        row.prop(s, "transfer_color", text="")
-        if smesh is not None:
-            row.prop_search(s, "color_attribute", smesh, "color_attributes", text="Colour")
-        else:
-            row.prop(s, "color_attribute", text="Colour")
-        row.active = s.transfer_color
+        _layer_row(box, s, "transfer_uv", "uv_map", smesh, "uv_layers", "UV Map")
+        _layer_row(box, s, "transfer_color", "color_attribute", smesh, "color_attributes", "Colour")
         box.prop(s, "transfer_vertex_groups")
         layout.prop(s, "arap")
 

@@ -3,6 +3,7 @@ import pytest
 import torch
 
 from diffumatch import Cancelled, MatchSettings, match, prepare_shape
+from diffumatch.diffusionnet import FeatureNetSettings
 from diffumatch.prior.denoiser import DiTConfig
 from diffumatch.prior.precond import build_model
 from diffumatch.zeroshot import ZeroShotSettings, optimise_pair
@@ -27,7 +28,8 @@ def prior():
 
 
 def small(**kw):
-    base = dict(iterations=2, net_width=32, net_out=32, net_blocks=2, net_k_eig=60, mask_samples=16, k_proper=40)
+    base = dict(iterations=2, net=FeatureNetSettings(width=32, out=32, blocks=2, k_eig=60), mask_samples=16,
+                k_proper=40)
     base.update(kw)
     return ZeroShotSettings(**base)
 

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from . import fmaps
-from .diffusionnet import seeded_diffusionnet, xyz_features
+from .diffusionnet import FeatureNetSettings, xyz_features
 from .spectral import PreparedShape, vertex_normals
 
 
@@ -106,7 +106,8 @@ def estimate_rotation(source: PreparedShape, target: PreparedShape, prior=None, 
                       k: int = 30, k_proper: int = 40, n_refine: int = 3, refine_rounds: int = 2,
                       device: str = "cpu") -> Alignment:
     """Choose the source rotation that makes the cheap map most proper (see module doc)."""
-    net = seeded_diffusionnet(seed, out_channels=64, width=32, n_blocks=2, k_eig=64).to(device).eval()
+    # a small network is enough to rank candidates, and it keeps 24+ forward passes cheap
+    net = FeatureNetSettings(width=32, blocks=2, out=64, k_eig=64).build(seed).to(device).eval()
     A_t = _coefficients(net, target, k, None, device)
 
     def score(R):

@@ -7,6 +7,8 @@ vertex order and of the discretisation (up to the operators' own accuracy).
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from torch import nn
 
@@ -107,6 +109,22 @@ class DiffusionNet(nn.Module):
         for block in self.blocks:
             h = block(h, ops)
         return self.last(h)
+
+
+@dataclass
+class FeatureNetSettings:
+    """Architecture of the per-pair feature extractor (SNK / DiffuMatch zero-shot setting)."""
+
+    width: int = 128
+    blocks: int = 4
+    out: int = 128
+    k_eig: int = 128
+    dropout: float = 0.0
+
+    def build(self, seed: int) -> "DiffusionNet":
+        """A fresh XYZ-input DiffusionNet seeded by ``seed``."""
+        return seeded_diffusionnet(seed, in_channels=3, out_channels=self.out, width=self.width,
+                                   n_blocks=self.blocks, k_eig=self.k_eig, dropout=self.dropout)
 
 
 def xyz_features(shape, device="cpu", rotation=None) -> torch.Tensor:

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from . import fmaps
-from .diffusionnet import seeded_diffusionnet, xyz_features
+from .diffusionnet import FeatureNetSettings, xyz_features
 from .spectral import PreparedShape
 
 
@@ -53,10 +53,7 @@ class MatchSettings:
     prior_path: str | None = None  # safetensors of the denoiser (None: the shipped weights)
     zero_shot: "ZeroShotSettings" = field(default_factory=lambda: _zero_shot_defaults())
     align: str = "none"            # "auto": estimate a rigid source rotation first (align.py)
-    net_width: int = 128
-    net_blocks: int = 4
-    net_out: int = 128
-    net_k_eig: int = 128
+    net: FeatureNetSettings = field(default_factory=FeatureNetSettings)
     seed: int = 0
     device: str = "cpu"
 
@@ -116,8 +113,7 @@ def descriptor_coefficients(source: PreparedShape, target: PreparedShape, settin
                             source_rotation: np.ndarray | None = None):
     """Random-weight DiffusionNet on XYZ -> spectral coefficients (k_init, d) on both shapes."""
     s, dev = settings, settings.device
-    net = seeded_diffusionnet(s.seed, in_channels=3, out_channels=s.net_out, width=s.net_width,
-                              n_blocks=s.net_blocks, k_eig=s.net_k_eig).to(dev).eval()
+    net = s.net.build(s.seed).to(dev).eval()
     k = s.k_init
     out = []
     for shape, rot in ((source, source_rotation), (target, None)):

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from . import fmaps
-from .diffusionnet import seeded_diffusionnet, xyz_features
+from .diffusionnet import FeatureNetSettings, xyz_features
 from .distill import distill_mask
 from .spectral import PreparedShape
 
@@ -41,11 +41,7 @@ class ZeroShotSettings:
     mask_every: int = 1         # recompute masks / proper maps every this many steps
     mask_samples: int = 100
     mask_sigma: float = 1.0
-    net_width: int = 128
-    net_blocks: int = 4
-    net_out: int = 128
-    net_k_eig: int = 128
-    dropout: float = 0.0
+    net: FeatureNetSettings = field(default_factory=FeatureNetSettings)
     seed: int = 0
     device: str = "cpu"
     losses: tuple = ("proper", "sds")   # ablations: any subset; "mask" is implied by "proper"
@@ -81,8 +77,7 @@ def optimise_pair(source: PreparedShape, target: PreparedShape, prior, settings:
 
     s, dev = settings, settings.device
     torch.manual_seed(s.seed)
-    net = seeded_diffusionnet(s.seed, in_channels=3, out_channels=s.net_out, width=s.net_width,
-                              n_blocks=s.net_blocks, k_eig=s.net_k_eig, dropout=s.dropout).to(dev)
+    net = s.net.build(s.seed).to(dev)
     net.train()
     opt = torch.optim.Adam(net.parameters(), lr=s.lr)
     gen = torch.Generator(device=dev).manual_seed(s.seed)
