@@ -28,7 +28,7 @@ def write_model_card(weights_path: str, stats: dict, data_path: str, command: st
 | file | `{os.path.basename(weights_path)}` |
 | SHA-256 | `{sha256}` |
 | date | {_dt.date.today().isoformat()} |
-| training data | {source}: {data_stats.get('n_maps', '?')} maps |{data_stats.get('k', '?')}x{data_stats.get('k', '?')}| from {data_stats.get('n_shapes', '?')} shapes of {data_stats.get('n_vertices', '?')} vertices |
+| training data | {source}: {data_stats.get('n_maps', '?')} absolute {data_stats.get('k', '?')}x{data_stats.get('k', '?')} maps from {data_stats.get('n_shapes', '?')} shapes of {data_stats.get('n_vertices', '?')} vertices (built in {float(data_stats.get('seconds', float('nan'))):.0f} s by `diffumatch prior-data`) |
 | data licence | {licence} |
 | architecture | DiT, patch {stats['dit']['patch']}, width {stats['dit']['width']}, depth {stats['dit']['depth']}, heads {stats['dit']['heads']}, {stats['n_parameters']} parameters |
 | preconditioning / loss | {stats['precond']} |
