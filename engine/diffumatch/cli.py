@@ -136,7 +136,7 @@ def cmd_prior_report(args) -> int:
     from .prior.weights import load_prior
 
     model = load_prior(args.weights)
-    stats = prior_report(model, load_dataset(args.data), args.out, label=os.path.basename(args.weights))
+    stats = prior_report(model, load_dataset(args.data), args.out, label=os.path.basename(args.weights or "shipped prior"))
     print(json.dumps({k: v for k, v in stats.items() if k in ("real", "samples")}, indent=2))
     return 0
 
