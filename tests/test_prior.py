@@ -50,15 +50,33 @@ def _diag_maps(n, seed=0):
     return maps
 
 
-def test_masks_are_finite_nonnegative_and_seeded():
+@pytest.mark.parametrize("estimator", ["paper-min", "paper-median", "reference"])
+def test_masks_are_finite_nonnegative_and_seeded(estimator):
     model = _randomised(build_model(TINY, "edm")).eval()
     C = torch.as_tensor(_diag_maps(1)[0])
-    m1 = distill_mask(model, C, generator=torch.Generator().manual_seed(3))
-    m2 = distill_mask(model, C, generator=torch.Generator().manual_seed(3))
-    m3 = distill_mask(model, C, generator=torch.Generator().manual_seed(4))
+    m1 = distill_mask(model, C, generator=torch.Generator().manual_seed(3), estimator=estimator)
+    m2 = distill_mask(model, C, generator=torch.Generator().manual_seed(3), estimator=estimator)
+    m3 = distill_mask(model, C, generator=torch.Generator().manual_seed(4), estimator=estimator)
     assert m1.shape == (30, 30) and torch.isfinite(m1).all() and (m1 >= 0).all()
     assert torch.equal(m1, m2) and not torch.equal(m1, m3)
-    batch = distill_mask(model, torch.stack([C, C]), generator=torch.Generator().manual_seed(3))
+    with pytest.raises(ValueError, match="unknown mask estimator"):
+        distill_mask(model, C, estimator="nope")
+
+
+def test_shipped_prior_mask_favours_the_diagonal_of_a_true_map(small_creature):
+    """With the shipped prior, a ground-truth |C| (a shape and its bent copy) gets low weights on its diagonal."""
+    from diffumatch.demo import bend
+    from diffumatch.prior.data import gt_abs_fmap, shape_basis
+    from diffumatch.prior.weights import load_prior
+
+    v, f = small_creature
+    ev, _ = shape_basis(v, f, 30)
+    ev2, m2 = shape_basis(bend(v, 0.4), f, 30)
+    C = torch.as_tensor(gt_abs_fmap(ev, ev2, m2))
+    m = distill_mask(load_prior(), C, generator=torch.Generator().manual_seed(0))
+    k = torch.arange(30)
+    assert m[k, k].mean() < 0.6 * m[(k[:, None] - k[None, :]).abs() > 5].mean()
+    batch = distill_mask(load_prior(), torch.stack([C, C]), generator=torch.Generator().manual_seed(3))
     assert batch.shape == (2, 30, 30)
 
 

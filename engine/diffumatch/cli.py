@@ -22,6 +22,8 @@ def _settings(args):
     if getattr(args, "prior", None):
         s.prior_path = args.prior
     s.align = args.align
+    if getattr(args, "mask_estimator", None):
+        s.mask_estimator = args.mask_estimator
     return s
 
 
@@ -173,6 +175,8 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--lam", type=float, default=None, help="mask weight lambda (overrides the method default)")
         sp.add_argument("--prior", default=None, help="denoiser weights (.safetensors) for fast/full modes")
         sp.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+        sp.add_argument("--mask-estimator", default=None, choices=["paper-min", "paper-median", "reference"],
+                        help="how the distilled M^2 becomes mask weights (fast/full modes)")
         sp.add_argument("--align", default=align_default, choices=["auto", "none"],
                         help=f"rigid pre-alignment of the source (default {align_default})")
 

@@ -50,6 +50,7 @@ class MatchSettings:
     lam_diffmask: float = 1.0      # paper supplement: lambda = 1 for Ini + Zoomout with our mask
     mask_sigma: float = 1.0        # distillation noise level s
     mask_samples: int = 100        # N noisy copies per distillation
+    mask_estimator: str = "paper-median"  # how M^2 becomes weights (distill.py, measured in BENCHMARKS.md)
     prior_path: str | None = None  # safetensors of the denoiser (None: the shipped weights)
     zero_shot: "ZeroShotSettings" = field(default_factory=lambda: _zero_shot_defaults())
     align: str = "none"            # "auto": estimate a rigid source rotation first (align.py)
@@ -134,7 +135,8 @@ def initial_map(mask_kind: str, A_s: torch.Tensor, A_t: torch.Tensor, source: Pr
 
         C_raw = fmaps.solve_masked_fmap(A_s, A_t)
         gen = torch.Generator(device=A_s.device).manual_seed(settings.seed)
-        mask = distill_mask(prior, C_raw.abs(), settings.mask_sigma, settings.mask_samples, generator=gen)
+        mask = distill_mask(prior, C_raw.abs(), settings.mask_sigma, settings.mask_samples, generator=gen,
+                            estimator=settings.mask_estimator)
         return fmaps.solve_masked_fmap(A_s, A_t, mask, settings.lam_diffmask)
     mask, lam = _axiomatic_mask(mask_kind, source, target, settings, A_s.device)
     return fmaps.solve_masked_fmap(A_s, A_t, mask, lam)
