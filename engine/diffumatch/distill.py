@@ -35,7 +35,7 @@ def _median_clip(m2: torch.Tensor) -> torch.Tensor:
 
 @torch.no_grad()
 def distill_mask(denoiser, C_abs: torch.Tensor, sigma: float = 1.0, n_samples: int = 100,
-                 generator: torch.Generator | None = None, estimator: str = "paper-median") -> torch.Tensor:
+                 generator: torch.Generator | None = None, estimator: str = "reference") -> torch.Tensor:
     """Distilled mask weights for one or several maps.
 
     Args:
