@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The interactive test in a GUI Blender: Debian trixie's `blender` (4.3) in a debootstrap
 # chroot, under Xvfb, runs tests/blender/gui_modal.py (modal Match Selected, progress ticks,
-# Esc cancels, a second run completes, undo, screenshots). Needs root; ~1.2 GB the first time.
+# Esc cancels, a second run completes, undo, screenshots of the DiffuMatch sidebar tab grabbed from
+# the X server). Needs root; ~1.2 GB the first time. DIFFUMATCH_GUI_ROOT reuses an existing chroot.
 #   bash scripts/gui_test.sh [OUT_DIR]        (OUT_DIR/gui_results.json, gui_running.png, gui_done.png)
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"

@@ -3,7 +3,8 @@
 
 Run: blender --factory-startup --enable-event-simulate -P gui_modal.py -- ZIP ENGINE_PYTHON OUT_DIR
 Writes OUT_DIR/gui_results.json ({"ok": bool, "checks": {...}, "log": [...]}) and screenshots
-OUT_DIR/gui_running.png, OUT_DIR/gui_done.png, then quits Blender. Everything runs from
+OUT_DIR/gui_running.png (mid-match), OUT_DIR/gui_done.png (after the second run), grabbed from the X
+server with the sidebar on the DiffuMatch tab, then quits Blender. Everything runs from
 bpy.app.timers callbacks, so the window's event loop (and the operator's modal timer) runs.
 """
 import json
@@ -59,12 +60,94 @@ def state():
     return importlib.import_module(MODULE + ".operators").State
 
 
+def x11_grab():
+    """The X display's root window as an (h, w, 3) uint8 array, through libX11 (a Blender dependency).
+
+    Blender's own screen.screenshot reads back a black frame under Xvfb; the X server has the real pixels."""
+    import ctypes
+    import ctypes.util
+
+    import numpy as np
+
+    class XImage(ctypes.Structure):
+        _fields_ = [("width", ctypes.c_int), ("height", ctypes.c_int), ("xoffset", ctypes.c_int),
+                    ("format", ctypes.c_int), ("data", ctypes.c_void_p), ("byte_order", ctypes.c_int),
+                    ("bitmap_unit", ctypes.c_int), ("bitmap_bit_order", ctypes.c_int), ("bitmap_pad", ctypes.c_int),
+                    ("depth", ctypes.c_int), ("bytes_per_line", ctypes.c_int), ("bits_per_pixel", ctypes.c_int),
+                    ("red_mask", ctypes.c_ulong), ("green_mask", ctypes.c_ulong), ("blue_mask", ctypes.c_ulong)]
+
+    x = ctypes.CDLL(ctypes.util.find_library("X11") or "libX11.so.6")
+    x.XOpenDisplay.restype = ctypes.c_void_p
+    x.XOpenDisplay.argtypes = [ctypes.c_char_p]
+    for fn in ("XDefaultScreen", "XDisplayWidth", "XDisplayHeight", "XCloseDisplay"):
+        getattr(x, fn).restype = ctypes.c_int
+    x.XDefaultScreen.argtypes = [ctypes.c_void_p]
+    x.XDisplayWidth.argtypes = x.XDisplayHeight.argtypes = [ctypes.c_void_p, ctypes.c_int]
+    x.XCloseDisplay.argtypes = [ctypes.c_void_p]
+    x.XDefaultRootWindow.restype = ctypes.c_ulong
+    x.XDefaultRootWindow.argtypes = [ctypes.c_void_p]
+    x.XGetImage.restype = ctypes.POINTER(XImage)
+    x.XGetImage.argtypes = [ctypes.c_void_p, ctypes.c_ulong, ctypes.c_int, ctypes.c_int, ctypes.c_uint,
+                            ctypes.c_uint, ctypes.c_ulong, ctypes.c_int]
+    x.XDestroyImage.argtypes = [ctypes.POINTER(XImage)]
+    dpy = x.XOpenDisplay(None)
+    if not dpy:
+        raise RuntimeError(f"cannot open X display {os.environ.get('DISPLAY')!r}")
+    try:
+        scr = x.XDefaultScreen(dpy)
+        w, h = x.XDisplayWidth(dpy, scr), x.XDisplayHeight(dpy, scr)
+        img = x.XGetImage(dpy, x.XDefaultRootWindow(dpy), 0, 0, w, h, 0xFFFFFFFF, 2)  # AllPlanes, ZPixmap
+        if not img:
+            raise RuntimeError("XGetImage failed")
+        im = img.contents
+        if im.bits_per_pixel != 32:
+            raise RuntimeError(f"unsupported X image: {im.bits_per_pixel} bits per pixel")
+        raw = ctypes.string_at(im.data, im.bytes_per_line * im.height)
+        px = np.frombuffer(raw, dtype="<u4" if im.byte_order == 0 else ">u4")
+        px = px.reshape(im.height, im.bytes_per_line // 4)[:, :im.width]
+        masks = (im.red_mask, im.green_mask, im.blue_mask)
+        x.XDestroyImage(img)
+    finally:
+        x.XCloseDisplay(dpy)
+    shifts = [(m & -m).bit_length() - 1 for m in masks]
+    return np.stack([((px & m) >> s).astype(np.uint8) for m, s in zip(masks, shifts)], axis=-1)
+
+
+def write_png(path, rgb):
+    import struct
+    import zlib
+
+    h, w, _ = rgb.shape
+    rows = b"".join(b"\x00" + rgb[i].tobytes() for i in range(h))
+
+    def chunk(tag, data):
+        return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF)
+
+    with open(path, "wb") as fh:
+        fh.write(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
+                 + chunk(b"IDAT", zlib.compress(rows, 6)) + chunk(b"IEND", b""))
+
+
 def screenshot(name):
     path = os.path.join(OUT, name)
     with override():
-        bpy.ops.wm.redraw_timer(type="DRAW_WIN_SWAP", iterations=1)  # a fresh frame in the buffer first
-        bpy.ops.screen.screenshot(filepath=path)
+        bpy.ops.wm.redraw_timer(type="DRAW_WIN_SWAP", iterations=1)  # a fresh frame on the display first
+    try:
+        rgb = x11_grab()
+        write_png(path, rgb)
+        lit = float((rgb.max(axis=-1) > 16).mean())
+        check(f"screenshot_{name}", lit > 0.2, f"{rgb.shape[1]}x{rgb.shape[0]} from X, {lit:.0%} non-black")
+    except Exception as exc:  # no X (e.g. a headless run): Blender's own, black under Xvfb
+        log(f"X grab failed ({exc}); screen.screenshot instead")
+        with override():
+            bpy.ops.screen.screenshot(filepath=path)
     log(f"screenshot {path}")
+
+
+def sidebar_ui():
+    win, area, _ = view3d()
+    ui = next(r for r in area.regions if r.type == "UI")
+    return win, ui, ui.x + ui.width - 8, ui.y + ui.height // 2  # over the tab strip, on no button
 
 
 def names():
@@ -95,16 +178,32 @@ def setup():
     bpy.context.view_layer.objects.active = tgt
     win, area, region = view3d()
     area.spaces[0].show_region_ui = True
-    try:
-        for r in area.regions:
-            if r.type == "UI":
-                r.active_panel_category = "DiffuMatch"
-    except (AttributeError, TypeError) as exc:
-        log(f"cannot select the sidebar tab: {exc}")
     with override():
         bpy.ops.view3d.view_selected()
     bpy.context.scene.diffumatch.mode = "fast"
     bpy.ops.ed.undo_push(message="scene ready")
+    return select_tab
+
+
+TAB = {"tries": 0}
+
+
+def select_tab():
+    """The sidebar on the DiffuMatch tab. Region.active_panel_category is read-only in 4.3, so
+    Ctrl+wheel over the sidebar's tab strip (Blender's own tab cycling; over a button that cycles
+    values it would go to the button), one simulated event per tick."""
+    win, ui, x, y = sidebar_ui()
+    if ui.active_panel_category != "DiffuMatch" and TAB["tries"] < 8:
+        if TAB["tries"] == 0:  # Esc closes the splash screen, which would take the events
+            win.event_simulate(type="ESC", value="PRESS")
+            win.event_simulate(type="ESC", value="RELEASE")
+            win.event_simulate(type="MOUSEMOVE", value="NOTHING", x=x, y=y)
+        else:
+            win.event_simulate(type="WHEELDOWNMOUSE", value="PRESS", x=x, y=y, ctrl=True)
+        TAB["tries"] += 1
+        log(f"sidebar tab {ui.active_panel_category!r}, try {TAB['tries']}")
+        return "again"
+    check("sidebar_tab", ui.active_panel_category == "DiffuMatch", f"{ui.active_panel_category} after {TAB['tries']}")
     return start_run_1
 
 
