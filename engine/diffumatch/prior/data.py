@@ -16,6 +16,7 @@ shape<->shape pairs fill the set up to the requested count.
 """
 from __future__ import annotations
 
+import json
 import os
 import re
 import time
@@ -31,6 +32,12 @@ ANNY_JOINT_LIMITS = [
     (r"^upperarm01\.", 60), (r"^lowerarm01\.", 55), (r"^wrist\.", 25), (r"^finger|^metacarpal", 12),
     (r"^clavicle\.", 8), (r"^shoulder01\.", 12), (r"^spine0[1-5]$", 10), (r"^neck0[1-3]$", 10), (r"^head$", 20),
 ]
+
+
+# phenotype parameters are sampled uniformly in these ranges ([0, 1] when absent). The shipped
+# prior uses the full ranges; adults only ({"age": (0.45, 0.95)}: MakeHuman age 0.5 is 25 years)
+# measured no better in fast mode (docs/BENCHMARKS.md, tag anny-adults-prior).
+ANNY_PHENOTYPE_RANGES: dict = {}
 
 
 def largest_component(verts: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -68,7 +75,7 @@ def random_rotations(n: int, max_deg: np.ndarray, rng: np.random.Generator) -> n
 class AnnyGenerator:
     """Random people from the `anny` model (needs ``pip install anny``)."""
 
-    def __init__(self, seed: int = 0):
+    def __init__(self, seed: int = 0, phenotype_ranges: dict | None = None):
         try:
             import anny
             import torch
@@ -77,6 +84,7 @@ class AnnyGenerator:
         self.torch = torch
         self.model = anny.Anny().to(dtype=torch.float32)
         self.rng = np.random.default_rng(seed)
+        self.phenotype_ranges = ANNY_PHENOTYPE_RANGES if phenotype_ranges is None else phenotype_ranges
         labels = list(self.model.bone_labels)
         self.max_deg = np.zeros(len(labels))
         for j, name in enumerate(labels):
@@ -101,11 +109,12 @@ class AnnyGenerator:
         return self._run(pose, {k: 0.5 for k in self.model.phenotype_labels})[0][self.keep]
 
     def sample(self, batch: int) -> np.ndarray:
-        """(batch, n, 3) random people (phenotypes ~ U(0, 1)) in random bounded poses."""
+        """(batch, n, 3) random people (phenotypes uniform in their ranges) in random bounded poses."""
         rot = random_rotations(batch, self.max_deg, self.rng)
         pose = np.tile(np.eye(4), (batch, len(self.max_deg), 1, 1))
         pose[..., :3, :3] = rot
-        phen = {k: self.rng.uniform(0, 1, batch) for k in self.model.phenotype_labels}
+        phen = {k: self.rng.uniform(*self.phenotype_ranges.get(k, (0.0, 1.0)), batch)
+                for k in self.model.phenotype_labels}
         return self._run(pose, phen)[:, self.keep]
 
 
@@ -179,6 +188,7 @@ def build_dataset(source: str, out_path: str, n_shapes: int = 400, n_maps: int =
         maps.append(gt_abs_fmap(bases[x][0], bases[y][0], bases[y][1]))
     maps = np.stack(maps)
     stats = {"source": source, "n_shapes": len(bases), "n_maps": int(len(maps)), "k": k, "seed": seed,
+             "phenotype_ranges": json.dumps(gen.phenotype_ranges) if source == "anny" else "",
              "n_vertices": int(len(template)), "seconds": time.perf_counter() - t0,
              "seconds_bases": t_basis}
     atomic_save_npz(out_path, maps=maps, **{f"stat_{key}": np.asarray(v) for key, v in stats.items()})
