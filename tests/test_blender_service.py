@@ -34,7 +34,7 @@ def loop_arrays(verts, faces, quads=False):
     total = np.array([len(p) for p in polys], np.int32)
     start = np.r_[0, np.cumsum(total)[:-1]].astype(np.int32)
     corner = np.concatenate(polys).astype(np.int32)
-    tris, tri_loops = [], []
+    tri_loops = []
     for s, n in zip(start, total):  # fan triangles of each polygon, as Blender's loop_triangles would be
         for k in range(1, n - 1):
             tri_loops.append([s, s + k, s + k + 1])

@@ -1,6 +1,5 @@
 """Correspondence outputs (issue 4): precise maps, transfers, seam-aware UVs, ARAP, proxy + lift."""
 import numpy as np
-import pytest
 from conftest import data_dir
 
 from diffumatch import prepare_shape

@@ -8,7 +8,7 @@ import torch
 
 from diffumatch.distill import distill_mask
 from diffumatch.prior.denoiser import DiT, DiTConfig, n_parameters
-from diffumatch.prior.precond import build_model, heun_sample, loss_fn
+from diffumatch.prior.precond import build_model, heun_sample
 
 TINY = DiTConfig(width=32, depth=2, heads=2)
 

@@ -8,7 +8,6 @@ import sys
 import tempfile
 import time
 
-import numpy as np
 
 from .. import fmaps
 from ..mesh import load_mesh

@@ -77,7 +77,7 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
             prep_seconds[name] = time.perf_counter() - t0
         return shapes[name]
 
-    records, all_errors = [], []
+    records = []
     mode = "a" if resume else "w"
     with open(jsonl, mode) as out:
         for src, tgt in tqdm(pairs, desc=f"{ds.name} {method}", disable=not show_progress, unit="pair"):

@@ -11,7 +11,6 @@ Both expose ``denoise(x, sigma)`` with x (B, 1, n, n), sigma scalar or (B,).
 """
 from __future__ import annotations
 
-import math
 
 import torch
 from torch import nn

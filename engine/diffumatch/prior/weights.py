@@ -5,7 +5,6 @@ import hashlib
 import json
 import os
 
-import torch
 
 from .denoiser import DiTConfig
 from .precond import build_model
