@@ -62,3 +62,55 @@ def test_fixed_seed_reproduces_the_map(pair, prior):
     b = match(*pair, "full", MatchSettings(k_final=50, seed=4, zero_shot=small(iterations=3)), prior=prior)
     assert np.array_equal(a.p2p, b.p2p) and np.array_equal(a.fmap_init, b.fmap_init)
     assert a.method == "diffumatch" and a.fmap.shape == (50, 50)
+
+
+def test_snapshots_do_not_change_the_optimisation(pair, prior):
+    plain = optimise_pair(*pair, prior, small(iterations=3))
+    snap = optimise_pair(*pair, prior, small(iterations=3, snapshots=(1, 2)))
+    assert sorted(snap.snapshots) == [1, 2, 3] and sorted(plain.snapshots) == [3]
+    assert torch.equal(plain.C12, snap.C12)
+    assert [h["total"] for h in plain.history] == [h["total"] for h in snap.history]
+
+
+def test_final_map_raw_is_the_unregularised_solve(pair, prior):
+    res = optimise_pair(*pair, prior, small(iterations=2, final_map="raw"))
+    raw, masked = res.snapshots[2]
+    assert torch.equal(res.C12, raw) and not torch.equal(raw, masked)
+
+
+@pytest.mark.parametrize("kw", [dict(sds_style="reference", sds_batch=4), dict(proper_from="raw"),
+                                dict(losses=("sds",))])
+def test_loss_variants_run_and_leave_the_prior_alone(pair, prior, kw):
+    prior.requires_grad_(True)
+    try:
+        res = optimise_pair(*pair, prior, small(iterations=2, **kw))
+        assert all(p.grad is None for p in prior.parameters())
+        assert np.isfinite([h["total"] for h in res.history]).all()
+    finally:
+        prior.requires_grad_(False)
+
+
+def test_reference_sds_pulls_negative_coefficients_to_zero(prior):
+    """The official release's SDS compares |C| with the signed map: negative entries get a large gradient."""
+    from diffumatch.zeroshot import _sds_loss
+
+    C = torch.tensor([[0.5, -0.5], [0.5, 0.5]]).repeat(2, 1, 1).requires_grad_(True)
+    s = ZeroShotSettings(sds_style="reference", sds_batch=8, lr=1e-3)
+    tiny = DiTConfig(width=16, depth=1, heads=2)
+    model = build_model(tiny, "edm").eval()
+    _sds_loss(C, lambda x, sig: model(torch.nn.functional.pad(x, (0, 28, 0, 28)), sig)[..., :2, :2],
+              s, torch.Generator().manual_seed(0)).backward()
+    g = C.grad[0]
+    assert g[0, 1] < -0.5 and abs(g[0, 0]) < 0.05
+
+
+def test_cli_zero_shot_overrides():
+    from diffumatch.cli import set_zero_shot_option
+
+    zs = ZeroShotSettings()
+    for item in ("iterations=7", "losses=proper", "snapshots=1,5", "net.width=16", "lr=0.01", "final_map=raw"):
+        set_zero_shot_option(zs, item)
+    assert (zs.iterations, zs.losses, zs.snapshots, zs.net.width, zs.lr, zs.final_map) == \
+        (7, ("proper",), (1, 5), 16, 0.01, "raw")
+    with pytest.raises(SystemExit):
+        set_zero_shot_option(zs, "no_such=1")

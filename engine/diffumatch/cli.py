@@ -24,7 +24,36 @@ def _settings(args):
     s.align = args.align
     if getattr(args, "mask_estimator", None):
         s.mask_estimator = args.mask_estimator
+    for item in getattr(args, "zs", None) or []:
+        set_zero_shot_option(s.zero_shot, item)
     return s
+
+
+def _number_or_text(text: str):
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text
+
+
+def set_zero_shot_option(zs, item: str) -> None:
+    """Apply ``KEY=VALUE`` to ZeroShotSettings (``net.KEY`` for the feature net); tuples are
+    comma-separated. The value is converted to the type of the field's current value."""
+    key, sep, value = item.partition("=")
+    obj, name = (zs.net, key[4:]) if key.startswith("net.") else (zs, key)
+    if not sep or not hasattr(obj, name) or name == "net":
+        raise SystemExit(f"--zs {item!r}: expected KEY=VALUE with KEY a zero-shot setting")
+    current = getattr(obj, name)
+    if isinstance(current, tuple):
+        parts = [p for p in value.split(",") if p]
+        conv = tuple(type(current[0])(p) if current else _number_or_text(p) for p in parts)
+    elif isinstance(current, bool):
+        conv = value.lower() in ("1", "true", "yes")
+    else:
+        conv = type(current)(value)
+    setattr(obj, name, conv)
 
 
 def cmd_match(args) -> int:
@@ -80,7 +109,8 @@ def cmd_bench(args) -> int:
     out = args.out or os.path.join("bench_out", f"{ds_name}__{label}{suffix}")
     summary = run_benchmark(args.data, args.method, out, protocol=args.pairs, limit=args.limit,
                             settings=_settings(args), cache_dir=args.cache, resume=args.resume,
-                            show_progress=not args.quiet, rotate_target=args.rotate_target)
+                            show_progress=not args.quiet, rotate_target=args.rotate_target,
+                            snapshot_eval=args.snapshot_eval)
     summary["method"] = label
     summary["command"] = "diffumatch " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     write_json(os.path.join(out, "summary.json"), summary)
@@ -199,6 +229,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--resume", action="store_true", help="skip pairs already in OUT/pairs.jsonl")
     b.add_argument("--rotate-target", type=int, default=None, metavar="SEED",
                    help="rotate each target by a random rotation (uniform on SO(3)) before matching")
+    b.add_argument("--zs", action="append", default=[], metavar="KEY=VALUE",
+                   help="zero-shot setting override, e.g. iterations=100, losses=proper, net.width=64")
+    b.add_argument("--snapshot-eval", action="store_true",
+                   help="diffumatch: also score the raw/masked maps at ZeroShotSettings.snapshots and k=128")
     b.add_argument("--tag", default=None, help="label of a variant (e.g. another prior): method@TAG in reports")
     common(b)
     b.set_defaults(func=cmd_bench)

@@ -151,7 +151,8 @@ def zoomout_schedule(k_start: int, k_end: int, step: int = 1) -> list[int]:
 
 
 def zoomout(C: torch.Tensor, evecs_src: torch.Tensor, evecs_tgt: torch.Tensor, mass_tgt: torch.Tensor,
-            k_end: int, step: int = 1, progress=None) -> tuple[torch.Tensor, torch.Tensor]:
+            k_end: int, step: int = 1, progress=None,
+            final_p2p: bool = True) -> tuple[torch.Tensor, torch.Tensor | None]:
     """ZoomOut (Melzi et al. 2019): alternate point map and functional map, growing the basis.
 
     Args:
@@ -159,15 +160,17 @@ def zoomout(C: torch.Tensor, evecs_src: torch.Tensor, evecs_tgt: torch.Tensor, m
         evecs_src (n_S, >=k_end), evecs_tgt (n_T, >=k_end), mass_tgt (n_T,).
         k_end: final size; step: basis increment per iteration.
         progress: optional callable(i, n) per iteration.
+        final_p2p: False skips the point map of the final C (one nearest-neighbour
+            search saved when only the functional map is wanted, as inside the zero-shot loop).
     Returns:
-        (C_end (k_end, k_end), p2p (n_T,) target -> source from the final map).
+        (C_end (k_end, k_end), p2p (n_T,) target -> source from the final map, or None).
     """
     k0 = C.shape[0]
     sizes = zoomout_schedule(k0, k_end, step)
     p2p = fmap_to_p2p(C, evecs_src, evecs_tgt)
     for it, k in enumerate(sizes):
         C = p2p_to_fmap(p2p, evecs_src[:, :k], evecs_tgt[:, :k], mass_tgt)
-        p2p = fmap_to_p2p(C, evecs_src, evecs_tgt)
+        p2p = fmap_to_p2p(C, evecs_src, evecs_tgt) if final_p2p or it + 1 < len(sizes) else None
         if progress is not None:
             progress(it + 1, len(sizes))
     return C, p2p

@@ -71,6 +71,8 @@ class Correspondence:
         timings: seconds per stage.
         rotation: (3, 3) rotation applied to the source's XYZ features (identity unless aligned).
         orientation: orientation score of the map (> 0 preserving, < 0 mirrored; align.py).
+        snapshots: full mode only, for analysis: step -> {"raw", "masked"} (k, k) maps of the
+            descriptors after that many optimisation steps (ZeroShotSettings.snapshots + last).
     """
 
     p2p: np.ndarray
@@ -80,6 +82,7 @@ class Correspondence:
     timings: dict = field(default_factory=dict)
     rotation: np.ndarray = field(default_factory=lambda: np.eye(3))
     orientation: float = float("nan")
+    snapshots: dict = field(default_factory=dict)
 
 
 def _descriptors(shape: PreparedShape, net, device, rotation=None) -> torch.Tensor:
@@ -201,8 +204,9 @@ def zero_shot(source: PreparedShape, target: PreparedShape, settings: MatchSetti
                            settings.zoomout_step, progress=zo_progress)
     timings = {f"optimise_{k}": v for k, v in res.profile.items()}
     timings.update(optimise=res.seconds, zoomout=time.perf_counter() - t0)
+    snaps = {n: {"raw": r.cpu().numpy(), "masked": m.cpu().numpy()} for n, (r, m) in res.snapshots.items()}
     return Correspondence(p2p.cpu().numpy().astype(np.int64), C.cpu().numpy(), res.C12.cpu().numpy(),
-                          "diffumatch", timings)
+                          "diffumatch", timings, snapshots=snaps)
 
 
 METHODS = ("spatial-nearest", "ini-zoomout-laplacian", "ini-zoomout-resolvent", "ini-zoomout-diffmask",

@@ -37,7 +37,9 @@ class ZeroShotSettings:
     lam: float = 1.0            # mask weight in the masked solve
     w_proper: float = 1.0
     w_sds: float = 1.0
-    sds_sigma: tuple = (0.02, 0.5)  # log-uniform range of the SDS noise level
+    sds_sigma: tuple = (0.02, 0.5)  # log-uniform range of the SDS noise level ("abs" style)
+    sds_style: str = "abs"      # "abs" | "reference" (see _sds_loss)
+    sds_batch: int = 32         # noise draws per map ("reference" style)
     mask_every: int = 1         # recompute masks / proper maps every this many steps
     mask_samples: int = 100
     mask_sigma: float = 1.0
@@ -45,6 +47,9 @@ class ZeroShotSettings:
     seed: int = 0
     device: str = "cpu"
     losses: tuple = ("proper", "sds")   # ablations: any subset; "mask" is implied by "proper"
+    proper_from: str = "masked"  # ZoomOut target built from the "masked" map (paper) or the "raw" one (ablation)
+    final_map: str = "masked"   # "masked": masked solve of the final descriptors; "raw": alpha = 0 map
+    snapshots: tuple = ()       # after these step counts, record (raw, masked) maps for analysis
 
 
 @dataclass
@@ -55,14 +60,66 @@ class ZeroShotResult:
     history: list = field(default_factory=list)
     seconds: float = 0.0
     profile: dict = field(default_factory=dict)
+    snapshots: dict = field(default_factory=dict)  # step -> (C_raw, C_masked), each (k, k)
+
+
+@torch.no_grad()
+def _current_maps(net, x_s, x_t, ops_s, ops_t, prior, s: ZeroShotSettings, step: int):
+    """(A_s, A_t, C_raw, C_masked) of the current descriptors, network in eval mode.
+
+    The distillation noise has its own generator (seed, step), so recording snapshots
+    does not change the optimisation's random stream.
+    """
+    gen = torch.Generator(device=x_s.device).manual_seed(s.seed * 100003 + step)
+    was_training = net.training
+    net.eval()
+    F_s, F_t = net(x_s, ops_s), net(x_t, ops_t)
+    net.train(was_training)
+    A_s = fmaps.spectral_coefficients(ops_s["evecs"][:, :s.k], ops_s["mass"], F_s)
+    A_t = fmaps.spectral_coefficients(ops_t["evecs"][:, :s.k], ops_t["mass"], F_t)
+    C_raw = fmaps.solve_masked_fmap(A_s, A_t)
+    mask = distill_mask(prior, C_raw.abs(), s.mask_sigma, s.mask_samples, generator=gen)
+    return A_s, A_t, C_raw, fmaps.solve_masked_fmap(A_s, A_t, mask, s.lam)
 
 
 def _proper_map(C_reg: torch.Tensor, ops_src, ops_tgt, k_end: int, step: int) -> torch.Tensor:
     """ZoomOut k -> k_end of a (detached) map, cut back to its original size."""
     k = C_reg.shape[0]
     C, _ = fmaps.zoomout(C_reg.detach(), ops_src["evecs"][:, :k_end], ops_tgt["evecs"][:, :k_end],
-                         ops_tgt["mass"], k_end, step)
+                         ops_tgt["mass"], k_end, step, final_p2p=False)
     return C[:k, :k]
+
+
+def _sds_loss(C_raw: torch.Tensor, prior, s: ZeroShotSettings, gen: torch.Generator) -> torch.Tensor:
+    """Score-distillation loss on |C_raw|, C_raw (2, k, k) (both directions); no gradient reaches D.
+
+    ``"abs"``: x = |C| + sigma n with sigma log-uniform in ``sds_sigma``, one noise draw per map;
+    the loss ``w/2 ||(|C| - sg(D(x, sigma)))||^2`` has gradient ``w (|C| - D)``, the SDS direction
+    on |C| (w = 1/sigma).
+    ``"reference"`` (the official release): ``sds_batch`` draws, sigma = 0.01 + U(0, 1),
+    g = mean(|C| - D); the target is the *signed* map minus ``lr * g``, compared with |C|. Its
+    gradient is ``lr * g`` on positive entries and ``~ -4 C`` on negative ones, so in effect it
+    is a penalty pulling negative coefficients to zero.
+    """
+    X = C_raw.abs()
+    dev = C_raw.device
+    if s.sds_style == "reference":
+        b = s.sds_batch
+        sigma = 0.01 + torch.rand(b * 2, device=dev, generator=gen)
+        noisy = X.detach().repeat(b, 1, 1) + sigma[:, None, None] * torch.randn((b * 2,) + X.shape[1:], generator=gen,
+                                                                              device=dev)
+        with torch.no_grad():
+            D = prior(noisy[:, None], sigma)[:, 0].reshape(b, 2, *X.shape[1:])
+            g = (X.detach()[None] - D).mean(0)
+            target = C_raw.detach() - s.lr * g
+        return ((X - target) ** 2).sum(dim=(1, 2)).mean()
+    log_lo, log_hi = math.log(s.sds_sigma[0]), math.log(s.sds_sigma[1])
+    sigma = torch.exp(torch.empty(2, device=dev).uniform_(log_lo, log_hi, generator=gen))
+    with torch.no_grad():
+        noisy = X.detach() + sigma[:, None, None] * torch.randn(X.shape, generator=gen, device=dev)
+        target = prior(noisy[:, None], sigma)[:, 0]
+    w = 1.0 / sigma
+    return 0.5 * (w[:, None, None] * (X - target) ** 2).sum(dim=(1, 2)).mean()
 
 
 def optimise_pair(source: PreparedShape, target: PreparedShape, prior, settings: ZeroShotSettings,
@@ -85,10 +142,9 @@ def optimise_pair(source: PreparedShape, target: PreparedShape, prior, settings:
     x_s, x_t = xyz_features(source, dev, source_rotation), xyz_features(target, dev)
     k = s.k
     prof = {"descriptors": 0.0, "backward": 0.0, "masks": 0.0, "proper_zoomout": 0.0, "sds": 0.0}
-    history = []
+    history, snapshots = [], {}
     t_start = time.perf_counter()
     C_proper = None
-    log_lo, log_hi = math.log(s.sds_sigma[0]), math.log(s.sds_sigma[1])
     for it in range(s.iterations):
         if should_cancel is not None and should_cancel():
             raise Cancelled("zero-shot optimisation was cancelled")
@@ -104,9 +160,12 @@ def optimise_pair(source: PreparedShape, target: PreparedShape, prior, settings:
             if C_proper is None or it % s.mask_every == 0:
                 t0 = time.perf_counter()
                 with torch.no_grad():
-                    masks = distill_mask(prior, C_raw.detach().abs(), s.mask_sigma, s.mask_samples, generator=gen)
-                    C_reg12 = fmaps.solve_masked_fmap(A_s.detach(), A_t.detach(), masks[0], s.lam)
-                    C_reg21 = fmaps.solve_masked_fmap(A_t.detach(), A_s.detach(), masks[1], s.lam)
+                    if s.proper_from == "raw":
+                        C_reg12, C_reg21 = C_raw.detach()
+                    else:
+                        masks = distill_mask(prior, C_raw.detach().abs(), s.mask_sigma, s.mask_samples, generator=gen)
+                        C_reg12 = fmaps.solve_masked_fmap(A_s.detach(), A_t.detach(), masks[0], s.lam)
+                        C_reg21 = fmaps.solve_masked_fmap(A_t.detach(), A_s.detach(), masks[1], s.lam)
                 prof["masks"] += time.perf_counter() - t0
                 t0 = time.perf_counter()
                 with torch.no_grad():
@@ -114,19 +173,12 @@ def optimise_pair(source: PreparedShape, target: PreparedShape, prior, settings:
                                             _proper_map(C_reg21, ops_t, ops_s, s.k_proper, s.proper_step)])
                 prof["proper_zoomout"] += time.perf_counter() - t0
             l_proper = ((C_raw - C_proper) ** 2).sum(dim=(1, 2)).mean()
-            losses["proper"] = float(l_proper)
+            losses["proper"] = float(l_proper.detach())
             total = total + s.w_proper * l_proper
         if "sds" in s.losses:
             t0 = time.perf_counter()
-            X = C_raw.abs()
-            sigma = torch.exp(torch.empty(2, device=dev).uniform_(log_lo, log_hi, generator=gen))
-            with torch.no_grad():
-                noisy = X.detach() + sigma[:, None, None] * torch.randn(X.shape, generator=gen, device=dev)
-                target = prior(noisy[:, None], sigma)[:, 0]
-            # gradient of this term w.r.t. X is w * (X - D(x, sigma)): the SDS direction
-            w = 1.0 / sigma  # (x - D)/sigma as in the SDS gradient of the paper
-            l_sds = 0.5 * (w[:, None, None] * (X - target) ** 2).sum(dim=(1, 2)).mean()
-            losses["sds"] = float(l_sds)
+            l_sds = _sds_loss(C_raw, prior, s, gen)
+            losses["sds"] = float(l_sds.detach())
             total = total + s.w_sds * l_sds
             prof["sds"] += time.perf_counter() - t0
         t0 = time.perf_counter()
@@ -135,16 +187,14 @@ def optimise_pair(source: PreparedShape, target: PreparedShape, prior, settings:
             total.backward()
             opt.step()
         prof["backward"] += time.perf_counter() - t0
-        losses["total"] = float(total)
+        losses["total"] = float(total.detach())
         history.append(losses)
         if progress is not None:
             progress(it + 1, s.iterations, losses)
+        if it + 1 in s.snapshots and it + 1 < s.iterations:
+            snapshots[it + 1] = _current_maps(net, x_s, x_t, ops_s, ops_t, prior, s, it + 1)[2:]
+    A_s, A_t, C_raw, C_masked = _current_maps(net, x_s, x_t, ops_s, ops_t, prior, s, s.iterations)
     net.eval()
-    with torch.no_grad():
-        F_s, F_t = net(x_s, ops_s), net(x_t, ops_t)
-        A_s = fmaps.spectral_coefficients(ops_s["evecs"][:, :k], ops_s["mass"], F_s)
-        A_t = fmaps.spectral_coefficients(ops_t["evecs"][:, :k], ops_t["mass"], F_t)
-        C_raw = fmaps.solve_masked_fmap(A_s, A_t)
-        mask = distill_mask(prior, C_raw.abs(), s.mask_sigma, s.mask_samples, generator=gen)
-        C12 = fmaps.solve_masked_fmap(A_s, A_t, mask, s.lam)
-    return ZeroShotResult(A_s, A_t, C12, history, time.perf_counter() - t_start, prof)
+    snapshots[s.iterations] = (C_raw, C_masked)
+    C12 = C_raw if s.final_map == "raw" else C_masked
+    return ZeroShotResult(A_s, A_t, C12, history, time.perf_counter() - t_start, prof, snapshots)

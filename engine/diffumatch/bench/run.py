@@ -35,15 +35,39 @@ def rotated_copy(path: str, rotation: np.ndarray, cache_dir: str | None):
                          name=os.path.splitext(os.path.basename(path))[0] + "-rotated")
 
 
+def _snapshot_errors(corr, S, T, settings: MatchSettings, vts_s, vts_t, geo) -> dict:
+    """Errors x100 of the snapshot maps of a full-mode match, each refined by ZoomOut."""
+    import torch
+
+    from .. import fmaps
+    from ..pipeline import Correspondence
+
+    ops_s, ops_t = S.torch_ops(settings.device), T.torch_ops(settings.device)
+
+    def err(C, k_end):
+        _, p2p = fmaps.zoomout(torch.as_tensor(C, device=settings.device), ops_s["evecs"], ops_t["evecs"],
+                               ops_t["mass"], k_end, settings.zoomout_step)
+        p2p_in = p2p_on_input_meshes(Correspondence(p2p.cpu().numpy(), corr.fmap, corr.fmap_init, ""), S, T)
+        return round(float(geodesic_errors(p2p_in, vts_s, vts_t, geo).mean() * 100), 4)
+
+    snaps = {f"{n}-{kind}": err(C, settings.k_final) for n, maps in sorted(corr.snapshots.items())
+             for kind, C in maps.items()}
+    return {"snapshots": snaps, "final_k128": err(corr.fmap_init, 128)}
+
+
 def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None = None,
                   limit: int | None = None, settings: MatchSettings | None = None,
                   cache_dir: str | None = None, resume: bool = False, show_progress: bool = True,
-                  rotate_target: int | None = None) -> dict:
+                  rotate_target: int | None = None, snapshot_eval: bool = False) -> dict:
     """Match every pair, write ``out_dir/pairs.jsonl``, ``summary.json`` and ``pck.png``.
 
     ``rotate_target``: a seed; each pair's target is rotated by a uniform random rotation
     (seeded by the seed and the pair's index) before matching. Geodesic errors do not
     depend on it (intrinsic), so the protocol is unchanged.
+
+    ``snapshot_eval`` (full mode): each pair's record also gets ``snapshots``, the error of
+    the raw and the masked map after each recorded step count, refined like the final map,
+    and ``final_k128``, the final map refined to 128 instead of k_final (the reference's size).
 
     ``seconds`` per pair is the matching time with both shapes already prepared
     (bases come from the cache after a shape's first use; preparation is timed separately).
@@ -93,8 +117,10 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
             seconds = time.perf_counter() - t0
             p2p = p2p_on_input_meshes(corr, S, T)
             vts_s, vts_t = ds.vts(src), ds.vts(tgt)
-            errs = geodesic_errors(p2p, vts_s, vts_t, geodesic_table(ds.shapes[src], vts_s, cache_dir))
+            geo = geodesic_table(ds.shapes[src], vts_s, cache_dir)
+            errs = geodesic_errors(p2p, vts_s, vts_t, geo)
             rec = {"source": src, "target": tgt, "error_x100": float(errs.mean() * 100), "seconds": seconds,
+                   **(_snapshot_errors(corr, S, T, settings, vts_s, vts_t, geo) if snapshot_eval else {}),
                    "orientation": corr.orientation,
                    "timings": {k: round(v, 4) for k, v in corr.timings.items()},
                    "pck": pck_curve(errs, PCK_THRESHOLDS).round(4).tolist()}
@@ -114,6 +140,11 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
         "settings": dataclasses.asdict(settings), "rotate_target": rotate_target, "pck_thresholds": PCK_THRESHOLDS.round(5).tolist(),
         "pck": pck.round(4).tolist(),
     }
+    snap_keys = sorted({k for r in records for k in r.get("snapshots", {})}, key=lambda k: (int(k.split("-")[0]), k))
+    if snap_keys:
+        summary["snapshot_mean_error_x100"] = {k: float(np.mean([r["snapshots"][k] for r in records
+                                                                 if k in r.get("snapshots", {})])) for k in snap_keys}
+        summary["final_k128_mean_error_x100"] = float(np.mean([r["final_k128"] for r in records if "final_k128" in r]))
     write_json(os.path.join(out_dir, "summary.json"), summary)
     plot_pck(os.path.join(out_dir, "pck.png"), {f"{method} ({summary['mean_error_x100']:.2f})": pck},
              PCK_THRESHOLDS, f"{ds.name}: {len(records)} pairs")
