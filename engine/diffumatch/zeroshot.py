@@ -29,7 +29,7 @@ from .spectral import PreparedShape
 
 @dataclass
 class ZeroShotSettings:
-    iterations: int = 300
+    iterations: int = 50        # paper 1000, reference 300; the raw map settles by ~25 (BENCHMARKS.md)
     lr: float = 1e-3
     k: int = 30                 # size of raw / masked maps
     k_proper: int = 40          # ZoomOut target of the in-loop proper map
@@ -40,7 +40,7 @@ class ZeroShotSettings:
     sds_sigma: tuple = (0.02, 0.5)  # log-uniform range of the SDS noise level ("abs" style)
     sds_style: str = "abs"      # "abs" | "reference" (see _sds_loss)
     sds_batch: int = 32         # noise draws per map ("reference" style)
-    mask_every: int = 1         # recompute masks / proper maps every this many steps
+    mask_every: int = 5         # recompute masks / proper maps every this many steps
     mask_samples: int = 100
     mask_sigma: float = 1.0
     net: FeatureNetSettings = field(default_factory=FeatureNetSettings)
@@ -48,7 +48,7 @@ class ZeroShotSettings:
     device: str = "cpu"
     losses: tuple = ("proper", "sds")   # ablations: any subset; "mask" is implied by "proper"
     proper_from: str = "masked"  # ZoomOut target built from the "masked" map (paper) or the "raw" one (ablation)
-    final_map: str = "masked"   # "masked": masked solve of the final descriptors; "raw": alpha = 0 map
+    final_map: str = "raw"      # "raw": alpha = 0 map (as the reference); "masked": masked solve of the final descriptors
     snapshots: tuple = ()       # after these step counts, record (raw, masked) maps for analysis
 
 

@@ -93,6 +93,23 @@ def append_accuracy_row(md_path: str, summary: dict, command: str) -> None:
         summary["machine"], f"`{command}`"])
 
 
+SNAPSHOT_TABLE = ("zeroshot-snapshots", "Zero-shot: error of the raw / masked map after N steps (issue 5)",
+                  ["dataset", "method", "protocol", "pairs", "after N steps: raw / masked", "final refined to 128",
+                   "final (reported)", "date", "git", "command"])
+
+
+def append_snapshot_row(md_path: str, summary: dict, command: str) -> None:
+    """One row of the zero-shot snapshot table (``bench --snapshot-eval``)."""
+    snaps = summary.get("snapshot_mean_error_x100") or {}
+    steps = sorted({int(k.split("-")[0]) for k in snaps})
+    cells = ", ".join(f"{n}: {snaps.get(f'{n}-raw', float('nan')):.2f} / {snaps.get(f'{n}-masked', float('nan')):.2f}"
+                      for n in steps)
+    append_row(md_path, SNAPSHOT_TABLE, [
+        summary["dataset"], summary["method"], summary["protocol"], summary["n_pairs"], cells,
+        f"{summary.get('final_k128_mean_error_x100', float('nan')):.2f}", f"{summary['mean_error_x100']:.2f}",
+        summary["date"], summary["git_rev"], f"`{command}`"])
+
+
 def write_json(path: str, obj) -> None:
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     with open(path, "w") as fh:
