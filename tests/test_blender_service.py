@@ -158,3 +158,14 @@ def test_probe_and_requirements():
     assert "torch" in report
     reqs = runner.pip_requirements(ENGINE)
     assert any(r.startswith("torch") for r in reqs) and not any(r.startswith("matplotlib") for r in reqs)
+
+
+def test_service_full_mode_takes_the_job_iterations(tmp_path):
+    pytest.importorskip("safetensors")
+    job, src, tgt = write_job(str(tmp_path), mode="full", iterations=2, arap={"enabled": False})
+    r, lines = run_service(job, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    stages = [ln["stage"] for ln in lines if "stage" in ln]
+    assert "Matching: optimising, step 2/2" in stages and not any("step 3/" in s for s in stages)
+    assert lines[-1]["method"] == "diffumatch"
+    assert np.load(tmp_path / "result.npz", allow_pickle=False)["p2p"].shape == (len(tgt["verts"]),)

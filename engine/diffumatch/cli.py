@@ -128,7 +128,8 @@ def cmd_bench(args) -> int:
 def cmd_profile(args) -> int:
     from .bench.profile import profile_timings
 
-    profile_timings(args.data, n_shapes=args.shapes, docs=args.docs, settings=_settings(args))
+    profile_timings(args.data, n_shapes=args.shapes, docs=args.docs, settings=_settings(args),
+                    full_pairs=args.full_pairs)
     return 0
 
 
@@ -209,6 +210,8 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
         sp.add_argument("--mask-estimator", default=None, choices=["paper-min", "paper-median", "reference"],
                         help="how the distilled M^2 becomes mask weights (fast/full modes)")
+        sp.add_argument("--zs", action="append", default=[], metavar="KEY=VALUE",
+                        help="full-mode (zero-shot) setting, e.g. iterations=100, losses=proper, net.width=64")
         sp.add_argument("--align", default=align_default, choices=["auto", "none"],
                         help=f"rigid pre-alignment of the source (default {align_default})")
 
@@ -231,8 +234,6 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--resume", action="store_true", help="skip pairs already in OUT/pairs.jsonl")
     b.add_argument("--rotate-target", type=int, default=None, metavar="SEED",
                    help="rotate each target by a random rotation (uniform on SO(3)) before matching")
-    b.add_argument("--zs", action="append", default=[], metavar="KEY=VALUE",
-                   help="zero-shot setting override, e.g. iterations=100, losses=proper, net.width=64")
     b.add_argument("--snapshot-eval", action="store_true",
                    help="diffumatch: also score the raw/masked maps at ZeroShotSettings.snapshots and k=128")
     b.add_argument("--tag", default=None, help="label of a variant (e.g. another prior): method@TAG in reports")
@@ -242,6 +243,7 @@ def build_parser() -> argparse.ArgumentParser:
     pr = sub.add_parser("profile", help="time shape preparation, ZoomOut and a match; record in BENCHMARKS.md")
     pr.add_argument("--data", required=True)
     pr.add_argument("--shapes", type=int, default=5)
+    pr.add_argument("--full-pairs", type=int, default=0, help="also time the full mode on N pairs")
     pr.add_argument("--docs", default="docs")
     common(pr)
     pr.set_defaults(func=cmd_profile)

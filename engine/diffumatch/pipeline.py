@@ -189,7 +189,7 @@ def zero_shot(source: PreparedShape, target: PreparedShape, settings: MatchSetti
 
     def step_progress(i, n, losses):
         if progress:
-            progress("optimise", 0.9 * i / n)
+            progress(f"optimising, step {i}/{n}", 0.9 * i / n)
 
     res = optimise_pair(source, target, prior, zs, step_progress, should_cancel, source_rotation)
     ops_s, ops_t = source.torch_ops(settings.device), target.torch_ops(settings.device)

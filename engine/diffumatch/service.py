@@ -13,6 +13,7 @@ Job file (JSON; paths relative to the job file's folder)::
      "source": "source.npz", "target": "target.npz", "output": "result.npz",
      "mode": "fast",                      # a SERVICE_MODES key or any pipeline method name
      "seed": 0, "device": "cpu", "cache_dir": "",
+     "iterations": 50,                    # full mode: zero-shot optimisation steps (optional)
      "transfer": {"uv": true, "color": "POINT" | "CORNER" | null, "vertex_groups": ["Arm", ...]},
      "arap": {"enabled": true, "iterations": 20}}
 
@@ -239,6 +240,8 @@ def run_job(job: dict, progress: Progress) -> dict:
     src_m = load_mesh_npz(job["source"], "source")
     tgt_m = load_mesh_npz(job["target"], "target")
     settings = MatchSettings(seed=int(job.get("seed", 0)), device=str(job.get("device") or "cpu"))
+    if job.get("iterations"):
+        settings.zero_shot.iterations = int(job["iterations"])
 
     def match_progress(stage, frac):
         if stage != "done":

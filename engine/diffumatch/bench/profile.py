@@ -54,9 +54,28 @@ def _fast_mode_timings(names, meshes, shapes, settings) -> dict:
             "fast mode match (bases from scratch)": scratch_t}
 
 
+def _full_mode_timings(names, shapes, settings, prior, n_pairs: int) -> dict:
+    """Full-mode match time per pair and its per-step stage breakdown (seconds per step)."""
+    totals, per_step = [], {}
+    for a, b in list(zip(names[:-1], names[1:]))[:n_pairs]:
+        t0 = time.perf_counter()
+        corr = match(shapes[a], shapes[b], "diffumatch", settings, prior=prior)
+        totals.append(time.perf_counter() - t0)
+        n = settings.zero_shot.iterations
+        for k, v in corr.timings.items():
+            if k.startswith("optimise_"):
+                per_step.setdefault(f"full mode, per step: {k[len('optimise_'):]}", []).append(v / n)
+        per_step.setdefault("full mode: final ZoomOut + point map", []).append(corr.timings["zoomout"])
+    it = settings.zero_shot.iterations
+    return {f"full mode match, {it} steps (bases cached)": totals, **per_step}
+
+
 def profile_timings(data_dir: str, n_shapes: int = 5, docs: str | None = "docs",
-                    settings: MatchSettings | None = None) -> dict:
-    """Time the stages on the first ``n_shapes`` shapes of the dataset's protocol and record them."""
+                    settings: MatchSettings | None = None, full_pairs: int = 0) -> dict:
+    """Time the stages on the first ``n_shapes`` shapes of the dataset's protocol and record them.
+
+    ``full_pairs`` > 0 also times the full mode (zero-shot optimisation) on that many pairs.
+    """
     settings = settings or MatchSettings()
     ds = Dataset.from_folder(data_dir)
     _, pairs = make_pairs(ds)
@@ -97,6 +116,10 @@ def profile_timings(data_dir: str, n_shapes: int = 5, docs: str | None = "docs",
         "ini-zoomout-resolvent match (bases cached)": total,
     }
     rows.update(_fast_mode_timings(names, meshes, shapes, settings))
+    if full_pairs > 0:
+        from ..prior.weights import load_prior
+
+        rows.update(_full_mode_timings(names, shapes, settings, load_prior(settings.prior_path), full_pairs))
     result = {"dataset": ds.name, "machine": machine_description(), "date": today(),
               "git_rev": git_revision(os.path.dirname(os.path.abspath(__file__))), "peak_rss_mb": peak_rss_mb(),
               "timings": {k: {"median": statistics.median(v), "max": max(v), "n": len(v)} for k, v in rows.items()}}
