@@ -114,3 +114,14 @@ def test_cli_zero_shot_overrides():
         (7, ("proper",), (1, 5), 16, 0.01, "raw")
     with pytest.raises(SystemExit):
         set_zero_shot_option(zs, "no_such=1")
+
+
+def test_early_stop_on_a_calm_map(pair, prior):
+    seen = []
+    # lr 0: the map never changes, so the run stops after min_iterations
+    res = optimise_pair(*pair, prior, small(iterations=40, lr=0.0, mask_every=2, stop_tol=1e-6, stop_patience=2,
+                                            min_iterations=6), progress=lambda i, n, l: seen.append(i))
+    assert res.steps == 6 and len(res.history) == 6 and seen[-1] == 40
+    assert [h.get("map_change") for h in res.history][2::2] == [0.0, 0.0]
+    moving = optimise_pair(*pair, prior, small(iterations=8, lr=1e-2, mask_every=2, stop_tol=1e-9, min_iterations=2))
+    assert moving.steps == 8 and sorted(moving.snapshots) == [8]

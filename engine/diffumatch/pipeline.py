@@ -68,7 +68,7 @@ class Correspondence:
         fmap: (k, k) float32 final functional map (source -> target coefficients), or empty.
         fmap_init: (k_init, k_init) map before refinement, or empty.
         method: name of the method that produced it.
-        timings: seconds per stage.
+        timings: seconds per stage (full mode: also ``optimise_steps``, the number of steps run).
         rotation: (3, 3) rotation applied to the source's XYZ features (identity unless aligned).
         orientation: orientation score of the map (> 0 preserving, < 0 mirrored; align.py).
         snapshots: full mode only, for analysis: step -> {"raw", "masked"} (k, k) maps of the
@@ -203,7 +203,7 @@ def zero_shot(source: PreparedShape, target: PreparedShape, settings: MatchSetti
     C, p2p = fmaps.zoomout(res.C12, ops_s["evecs"], ops_t["evecs"], ops_t["mass"], settings.k_final,
                            settings.zoomout_step, progress=zo_progress)
     timings = {f"optimise_{k}": v for k, v in res.profile.items()}
-    timings.update(optimise=res.seconds, zoomout=time.perf_counter() - t0)
+    timings.update(optimise=res.seconds, zoomout=time.perf_counter() - t0, optimise_steps=res.steps)
     snaps = {n: {"raw": r.cpu().numpy(), "masked": m.cpu().numpy()} for n, (r, m) in res.snapshots.items()}
     return Correspondence(p2p.cpu().numpy().astype(np.int64), C.cpu().numpy(), res.C12.cpu().numpy(),
                           "diffumatch", timings, snapshots=snaps)

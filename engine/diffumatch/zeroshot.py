@@ -50,6 +50,12 @@ class ZeroShotSettings:
     proper_from: str = "masked"  # ZoomOut target built from the "masked" map (paper) or the "raw" one (ablation)
     final_map: str = "raw"      # "raw": alpha = 0 map (as the reference); "masked": masked solve of the final descriptors
     snapshots: tuple = ()       # after these step counts, record (raw, masked) maps for analysis
+    # early stop: every mask_every steps the raw maps' relative change ||C - C_prev|| / ||C_prev||
+    # since the previous check is recorded ("map_change"); below stop_tol for stop_patience checks
+    # in a row (and after min_iterations) ends the run. stop_tol = 0 runs all iterations.
+    stop_tol: float = 0.0
+    stop_patience: int = 2
+    min_iterations: int = 20
 
 
 @dataclass
@@ -61,6 +67,7 @@ class ZeroShotResult:
     seconds: float = 0.0
     profile: dict = field(default_factory=dict)
     snapshots: dict = field(default_factory=dict)  # step -> (C_raw, C_masked), each (k, k)
+    steps: int = 0               # optimisation steps run (fewer than iterations after an early stop)
 
 
 @torch.no_grad()
@@ -127,7 +134,8 @@ def optimise_pair(source: PreparedShape, target: PreparedShape, prior, settings:
                   source_rotation: np.ndarray | None = None) -> ZeroShotResult:
     """Run the per-pair optimisation; returns the final descriptors' coefficients and map.
 
-    progress(step, total, losses: dict) is called every step; should_cancel() is polled
+    progress(step, total, losses: dict) is called every step (step = total after an early
+    stop, so progress bars complete); should_cancel() is polled
     every step and raises :class:`diffumatch.pipeline.Cancelled`.
     """
     from .pipeline import Cancelled
@@ -144,7 +152,8 @@ def optimise_pair(source: PreparedShape, target: PreparedShape, prior, settings:
     prof = {"descriptors": 0.0, "backward": 0.0, "masks": 0.0, "proper_zoomout": 0.0, "sds": 0.0}
     history, snapshots = [], {}
     t_start = time.perf_counter()
-    C_proper = None
+    C_proper, C_checked, calm = None, None, 0
+    steps = 0
     for it in range(s.iterations):
         if should_cancel is not None and should_cancel():
             raise Cancelled("zero-shot optimisation was cancelled")
@@ -155,6 +164,13 @@ def optimise_pair(source: PreparedShape, target: PreparedShape, prior, settings:
         C_raw = torch.stack([fmaps.solve_masked_fmap(A_s, A_t), fmaps.solve_masked_fmap(A_t, A_s)])  # 12, 21
         prof["descriptors"] += time.perf_counter() - t0
         losses = {}
+        if it % s.mask_every == 0:  # convergence check on the raw maps
+            C_now = C_raw.detach()
+            if C_checked is not None:
+                change = float((C_now - C_checked).norm() / C_checked.norm().clamp_min(1e-12))
+                losses["map_change"] = change
+                calm = calm + 1 if change < s.stop_tol else 0
+            C_checked = C_now
         total = C_raw.new_zeros(())
         if "proper" in s.losses:
             if C_proper is None or it % s.mask_every == 0:
@@ -189,12 +205,16 @@ def optimise_pair(source: PreparedShape, target: PreparedShape, prior, settings:
         prof["backward"] += time.perf_counter() - t0
         losses["total"] = float(total.detach())
         history.append(losses)
+        steps = it + 1
+        stop = s.stop_tol > 0 and steps >= s.min_iterations and calm >= s.stop_patience
         if progress is not None:
-            progress(it + 1, s.iterations, losses)
-        if it + 1 in s.snapshots and it + 1 < s.iterations:
-            snapshots[it + 1] = _current_maps(net, x_s, x_t, ops_s, ops_t, prior, s, it + 1)[2:]
-    A_s, A_t, C_raw, C_masked = _current_maps(net, x_s, x_t, ops_s, ops_t, prior, s, s.iterations)
+            progress(s.iterations if stop else steps, s.iterations, losses)
+        if stop:
+            break
+        if steps in s.snapshots and steps < s.iterations:
+            snapshots[steps] = _current_maps(net, x_s, x_t, ops_s, ops_t, prior, s, steps)[2:]
+    A_s, A_t, C_raw, C_masked = _current_maps(net, x_s, x_t, ops_s, ops_t, prior, s, steps)
     net.eval()
-    snapshots[s.iterations] = (C_raw, C_masked)
+    snapshots[steps] = (C_raw, C_masked)
     C12 = C_raw if s.final_map == "raw" else C_masked
-    return ZeroShotResult(A_s, A_t, C12, history, time.perf_counter() - t_start, prof, snapshots)
+    return ZeroShotResult(A_s, A_t, C12, history, time.perf_counter() - t_start, prof, snapshots, steps)

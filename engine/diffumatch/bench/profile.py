@@ -61,9 +61,9 @@ def _full_mode_timings(names, shapes, settings, prior, n_pairs: int) -> dict:
         t0 = time.perf_counter()
         corr = match(shapes[a], shapes[b], "diffumatch", settings, prior=prior)
         totals.append(time.perf_counter() - t0)
-        n = settings.zero_shot.iterations
+        n = corr.timings["optimise_steps"]
         for k, v in corr.timings.items():
-            if k.startswith("optimise_"):
+            if k.startswith("optimise_") and k != "optimise_steps":
                 per_step.setdefault(f"full mode, per step: {k[len('optimise_'):]}", []).append(v / n)
         per_step.setdefault("full mode: final ZoomOut + point map", []).append(corr.timings["zoomout"])
     it = settings.zero_shot.iterations
