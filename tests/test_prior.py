@@ -50,7 +50,7 @@ def _diag_maps(n, seed=0):
     return maps
 
 
-@pytest.mark.parametrize("estimator", ["paper-min", "paper-median", "reference"])
+@pytest.mark.parametrize("estimator", ["paper-min", "paper-median", "reference", "reference-sqrt"])
 def test_masks_are_finite_nonnegative_and_seeded(estimator):
     model = _randomised(build_model(TINY, "edm")).eval()
     C = torch.as_tensor(_diag_maps(1)[0])

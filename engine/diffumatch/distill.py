@@ -18,13 +18,16 @@ non-negative weights matters a lot (docs/BENCHMARKS.md, "mask estimators"):
   rest a bounded penalty.
 * ``"reference"``: what the official release computes: reflected noise
   x = ||C| + n|, ratio of means ``E|x - D| / (2 s) / E|x|``, the median clip
-  above, square root, minimum subtracted; its result is used as the weights.
+  above, square root, minimum subtracted; its result is used as the weights (the
+  release's ``normalize: True`` branch).
+* ``"reference-sqrt"``: the same ratio of means without the median clip: square root,
+  minimum subtracted (the branch its shipped matching configs select, ``normalize: False``).
 """
 from __future__ import annotations
 
 import torch
 
-ESTIMATORS = ("paper-min", "paper-median", "reference")
+ESTIMATORS = ("paper-min", "paper-median", "reference", "reference-sqrt")
 
 
 def _median_clip(m2: torch.Tensor) -> torch.Tensor:
@@ -53,14 +56,15 @@ def distill_mask(denoiser, C_abs: torch.Tensor, sigma: float = 1.0, n_samples: i
     X = (C_abs[None] if single else C_abs).float()
     B, k, _ = X.shape
     noise = torch.randn((n_samples, B, k, k), generator=generator, device=X.device) * sigma
-    if estimator == "reference":
+    reference = estimator.startswith("reference")
+    if reference:
         x = (X[None] + noise).abs()
     else:
         x = X[None] + noise.abs()
     D = denoiser(x.reshape(n_samples * B, 1, k, k), sigma).reshape(n_samples, B, k, k)
-    if estimator == "reference":
+    if reference:
         m2 = (x - D).abs().mean(0) / (2 * sigma) / x.mean(0).clamp_min(1e-12)
-        w = _median_clip(m2).sqrt()
+        w = (_median_clip(m2) if estimator == "reference" else m2).sqrt()
         w = w - w.amin(dim=(1, 2), keepdim=True)
     else:
         m2 = ((x - D) / (2 * sigma ** 2 * x)).mean(0)

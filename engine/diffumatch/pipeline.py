@@ -47,10 +47,10 @@ class MatchSettings:
     lam_laplacian: float = 1e-3
     lam_resolvent: float = 1.0     # reference 100; tuned on FAUST training pairs (docs/BENCHMARKS.md)
     resolvent_gamma: float = 0.5
-    lam_diffmask: float = 0.3      # paper: 1; 0.3 / 1 / 3 give 5.88 / 7.17 / 8.64 on FAUST dev pairs
+    lam_diffmask: float = 0.3      # paper: 1; with reference-sqrt 0.3 / 1 / 2 give 5.53 / 6.08 / 6.65 (FAUST dev)
     mask_sigma: float = 1.0        # distillation noise level s
     mask_samples: int = 100        # N noisy copies per distillation
-    mask_estimator: str = "reference"  # how M^2 becomes weights (distill.py; measured in BENCHMARKS.md)
+    mask_estimator: str = "reference-sqrt"  # how M^2 becomes weights (distill.py; measured in BENCHMARKS.md)
     prior_path: str | None = None  # safetensors of the denoiser (None: the shipped weights)
     zero_shot: "ZeroShotSettings" = field(default_factory=lambda: _zero_shot_defaults())
     align: str = "none"            # "auto": estimate a rigid source rotation first (align.py)
