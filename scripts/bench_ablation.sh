@@ -20,7 +20,9 @@ run 1 vanilla-sds diffumatch --zs losses=sds
 run 1 mask-sds diffumatch --zs losses=sds --zs final_map=masked
 run 1 mask-zoomout ini-zoomout-diffmask
 run 1 ref-lambda diffumatch --zs lam=0.1
+run 1 masks-every-step diffumatch --zs mask_every=1
 run 2 proper-no-mask diffumatch --zs losses=proper --zs proper_from=raw
 run 2 mask-proper diffumatch --zs losses=proper
 run 2 ref-sds diffumatch --zs sds_style=reference
 run 2 ref-dropout diffumatch --zs net.dropout=0.5
+run 2 mask-samples-32 diffumatch --zs mask_samples=32

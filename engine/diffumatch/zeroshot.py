@@ -9,7 +9,9 @@ Each step:
      L_SDS: x = |C_raw| + sigma n, target D(x, sigma) (no backprop through D),
      loss w(sigma) ||(|C_raw| - target)||^2 / 2, whose gradient is the SDS direction;
   5. Adam step on theta only.
-The final map is the masked map of the optimised descriptors, refined by ZoomOut to k_final.
+The final map (``final_map``) is the raw map of the optimised descriptors, as in the
+official release (the masked one is less stable, docs/BENCHMARKS.md), refined by ZoomOut
+to k_final in :func:`diffumatch.pipeline.zero_shot`.
 """
 from __future__ import annotations
 
