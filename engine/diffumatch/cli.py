@@ -195,6 +195,7 @@ def cmd_demo_meshes(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .distill import ESTIMATORS
     from .pipeline import METHODS, MODE_ALIASES
 
     p = argparse.ArgumentParser(prog="diffumatch", description="Zero-shot dense shape correspondence.")
@@ -208,7 +209,7 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--lam", type=float, default=None, help="mask weight lambda (overrides the method default)")
         sp.add_argument("--prior", default=None, help="denoiser weights (.safetensors) for fast/full modes")
         sp.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
-        sp.add_argument("--mask-estimator", default=None, choices=["paper-min", "paper-median", "reference", "reference-sqrt"],
+        sp.add_argument("--mask-estimator", default=None, choices=list(ESTIMATORS),
                         help="how the distilled M^2 becomes mask weights (fast/full modes)")
         sp.add_argument("--zs", action="append", default=[], metavar="KEY=VALUE",
                         help="full-mode (zero-shot) setting, e.g. iterations=100, losses=proper, net.width=64")

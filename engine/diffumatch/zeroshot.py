@@ -64,12 +64,19 @@ class ZeroShotSettings:
 class ZeroShotResult:
     A_src: torch.Tensor
     A_tgt: torch.Tensor
-    C12: torch.Tensor            # (k, k) final masked map, source -> target
+    C12: torch.Tensor            # (k, k) final map (raw or masked, per final_map), source -> target
     history: list = field(default_factory=list)
     seconds: float = 0.0
     profile: dict = field(default_factory=dict)
     snapshots: dict = field(default_factory=dict)  # step -> (C_raw, C_masked), each (k, k)
     steps: int = 0               # optimisation steps run (fewer than iterations after an early stop)
+
+
+def _coefficients(net, x_s, x_t, ops_s, ops_t, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(A_s, A_t), each (k, d): spectral coefficients of the network's descriptors."""
+    F_s, F_t = net(x_s, ops_s), net(x_t, ops_t)
+    return (fmaps.spectral_coefficients(ops_s["evecs"][:, :k], ops_s["mass"], F_s),
+            fmaps.spectral_coefficients(ops_t["evecs"][:, :k], ops_t["mass"], F_t))
 
 
 @torch.no_grad()
@@ -82,10 +89,8 @@ def _current_maps(net, x_s, x_t, ops_s, ops_t, prior, s: ZeroShotSettings, step:
     gen = torch.Generator(device=x_s.device).manual_seed(s.seed * 100003 + step)
     was_training = net.training
     net.eval()
-    F_s, F_t = net(x_s, ops_s), net(x_t, ops_t)
+    A_s, A_t = _coefficients(net, x_s, x_t, ops_s, ops_t, s.k)
     net.train(was_training)
-    A_s = fmaps.spectral_coefficients(ops_s["evecs"][:, :s.k], ops_s["mass"], F_s)
-    A_t = fmaps.spectral_coefficients(ops_t["evecs"][:, :s.k], ops_t["mass"], F_t)
     C_raw = fmaps.solve_masked_fmap(A_s, A_t)
     mask = distill_mask(prior, C_raw.abs(), s.mask_sigma, s.mask_samples, generator=gen)
     return A_s, A_t, C_raw, fmaps.solve_masked_fmap(A_s, A_t, mask, s.lam)
@@ -150,7 +155,6 @@ def optimise_pair(source: PreparedShape, target: PreparedShape, prior, settings:
     gen = torch.Generator(device=dev).manual_seed(s.seed)
     ops_s, ops_t = source.torch_ops(dev), target.torch_ops(dev)
     x_s, x_t = xyz_features(source, dev, source_rotation), xyz_features(target, dev)
-    k = s.k
     prof = {"descriptors": 0.0, "backward": 0.0, "masks": 0.0, "proper_zoomout": 0.0, "sds": 0.0}
     history, snapshots = [], {}
     t_start = time.perf_counter()
@@ -160,9 +164,7 @@ def optimise_pair(source: PreparedShape, target: PreparedShape, prior, settings:
         if should_cancel is not None and should_cancel():
             raise Cancelled("zero-shot optimisation was cancelled")
         t0 = time.perf_counter()
-        F_s, F_t = net(x_s, ops_s), net(x_t, ops_t)
-        A_s = fmaps.spectral_coefficients(ops_s["evecs"][:, :k], ops_s["mass"], F_s)
-        A_t = fmaps.spectral_coefficients(ops_t["evecs"][:, :k], ops_t["mass"], F_t)
+        A_s, A_t = _coefficients(net, x_s, x_t, ops_s, ops_t, s.k)
         C_raw = torch.stack([fmaps.solve_masked_fmap(A_s, A_t), fmaps.solve_masked_fmap(A_t, A_s)])  # 12, 21
         prof["descriptors"] += time.perf_counter() - t0
         losses = {}
@@ -216,7 +218,6 @@ def optimise_pair(source: PreparedShape, target: PreparedShape, prior, settings:
         if steps in s.snapshots and steps < s.iterations:
             snapshots[steps] = _current_maps(net, x_s, x_t, ops_s, ops_t, prior, s, steps)[2:]
     A_s, A_t, C_raw, C_masked = _current_maps(net, x_s, x_t, ops_s, ops_t, prior, s, steps)
-    net.eval()
     snapshots[steps] = (C_raw, C_masked)
     C12 = C_raw if s.final_map == "raw" else C_masked
     return ZeroShotResult(A_s, A_t, C12, history, time.perf_counter() - t_start, prof, snapshots, steps)

@@ -35,19 +35,24 @@ def rotated_copy(path: str, rotation: np.ndarray, cache_dir: str | None):
                          name=os.path.splitext(os.path.basename(path))[0] + "-rotated")
 
 
-def _snapshot_errors(corr, S, T, settings: MatchSettings, vts_s, vts_t, geo) -> dict:
-    """Errors x100 of the snapshot maps of a full-mode match, each refined by ZoomOut."""
+def _snapshot_errors(corr, S, T, settings: MatchSettings, vts_s, vts_t, geo, final_error: float) -> dict:
+    """Errors x100 of the snapshot maps of a full-mode match, each refined by ZoomOut.
+
+    The snapshot that is the final map itself takes ``final_error`` (the same refinement
+    was already scored).
+    """
     import torch
 
     from .. import fmaps
-    from ..pipeline import Correspondence
 
     ops_s, ops_t = S.torch_ops(settings.device), T.torch_ops(settings.device)
 
     def err(C, k_end):
+        if k_end == settings.k_final and np.array_equal(C, corr.fmap_init):
+            return round(final_error, 4)
         _, p2p = fmaps.zoomout(torch.as_tensor(C, device=settings.device), ops_s["evecs"], ops_t["evecs"],
                                ops_t["mass"], k_end, settings.zoomout_step)
-        p2p_in = p2p_on_input_meshes(Correspondence(p2p.cpu().numpy(), corr.fmap, corr.fmap_init, ""), S, T)
+        p2p_in = p2p_on_input_meshes(dataclasses.replace(corr, p2p=p2p.cpu().numpy()), S, T)
         return round(float(geodesic_errors(p2p_in, vts_s, vts_t, geo).mean() * 100), 4)
 
     snaps = {f"{n}-{kind}": err(C, settings.k_final) for n, maps in sorted(corr.snapshots.items())
@@ -119,8 +124,9 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
             vts_s, vts_t = ds.vts(src), ds.vts(tgt)
             geo = geodesic_table(ds.shapes[src], vts_s, cache_dir)
             errs = geodesic_errors(p2p, vts_s, vts_t, geo)
-            rec = {"source": src, "target": tgt, "error_x100": float(errs.mean() * 100), "seconds": seconds,
-                   **(_snapshot_errors(corr, S, T, settings, vts_s, vts_t, geo) if snapshot_eval else {}),
+            error = float(errs.mean() * 100)
+            rec = {"source": src, "target": tgt, "error_x100": error, "seconds": seconds,
+                   **(_snapshot_errors(corr, S, T, settings, vts_s, vts_t, geo, error) if snapshot_eval else {}),
                    "orientation": corr.orientation,
                    "timings": {k: round(v, 4) for k, v in corr.timings.items()},
                    "pck": pck_curve(errs, PCK_THRESHOLDS).round(4).tolist()}
