@@ -15,7 +15,7 @@ class DiffuMatchError(RuntimeError):
 
 
 def match(source, target, *, mode: str = "fast", uv=True, color=False, vertex_groups: bool = False,
-          arap: bool = False, arap_iterations: int = 20, iterations: int = 50, seed: int = 0,
+          arap: bool = False, arap_iterations: int = 20, iterations: int = 50, align: str = "auto", seed: int = 0,
           device: str = "DEFAULT", method: str = "") -> list[str]:
     """Match ``source`` to ``target`` (objects or names) and write the results onto ``target``.
 
@@ -25,6 +25,7 @@ def match(source, target, *, mode: str = "fast", uv=True, color=False, vertex_gr
         arap: also create ``<source>_in_<target>_topology``.
         mode: "fast" or "full"; ``method`` overrides it with an engine method name.
         iterations: optimisation steps of the full mode.
+        align: "auto" (estimate a rigid rotation of the source first) or "none".
     Returns:
         What was created (e.g. ``["UV map 'DiffuMatch_UV'"]``).
     Raises:
@@ -38,7 +39,8 @@ def match(source, target, *, mode: str = "fast", uv=True, color=False, vertex_gr
     kwargs = dict(source=name(source), target=name(target), mode=mode, transfer_uv=bool(uv),
                   uv_map=uv if isinstance(uv, str) else "", transfer_color=bool(color),
                   color_attribute=color if isinstance(color, str) else "", transfer_vertex_groups=vertex_groups,
-                  arap=arap, arap_iterations=arap_iterations, iterations=iterations, seed=seed, device=device, method=method)
+                  arap=arap, arap_iterations=arap_iterations, iterations=iterations, align=align.upper(), seed=seed,
+                  device=device, method=method)
     try:
         result = bpy.ops.diffumatch.match_selected("EXEC_DEFAULT", **kwargs)
     except RuntimeError as exc:  # the operator's ERROR report

@@ -32,6 +32,8 @@ def parse(argv):
     p.add_argument("--mode", default="fast", choices=["fast", "full"])
     p.add_argument("--method", default="", help="an engine method name overriding --mode")
     p.add_argument("--iterations", type=int, default=50, help="optimisation steps of --mode full")
+    p.add_argument("--align", default="auto", choices=["auto", "none"],
+                   help="rigid pre-alignment of the source (default auto)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="DEFAULT", choices=["DEFAULT", "cpu", "cuda", "mps"])
     p.add_argument("--engine-python", help="the engine's interpreter (default: preferences / auto-detect)")
@@ -83,7 +85,7 @@ def main(argv) -> int:
         try:
             created = dm.match(source, target, mode=args.mode, method=args.method, uv=uv, color=colors,
                                vertex_groups=args.vertex_groups, arap=args.arap,
-                               arap_iterations=args.arap_iterations, iterations=args.iterations, seed=args.seed,
+                               arap_iterations=args.arap_iterations, iterations=args.iterations, align=args.align, seed=args.seed,
                                device=args.device)
         except dm.DiffuMatchError as exc:
             print(f"diffumatch batch: error: {exc}", file=sys.stderr)

@@ -147,7 +147,7 @@ class MatchJob:
             job = {"format": 1, "source": "source.npz", "target": "target.npz", "output": "result.npz",
                    "source_name": self.source.name, "target_name": self.target.name,
                    "mode": op.method or op.mode, "seed": op.seed, "device": device, "cache_dir": cache,
-                   "iterations": op.iterations,
+                   "iterations": op.iterations, "align": op.align.lower(),
                    "transfer": {"uv": bool(plan["uv"]), "color": plan["color_domain"],
                                 "vertex_groups": plan["vertex_groups"]},
                    "arap": {"enabled": bool(plan["arap"]), "iterations": op.arap_iterations}}
@@ -229,13 +229,18 @@ def _settings_props() -> dict:
     ann["iterations"] = bpy.props.IntProperty(
         name="Full-Mode Steps", default=50, min=1, max=2000,
         description="Optimisation steps of the Full mode (the map settles by about 25 on benchmark pairs)")
+    ann["align"] = bpy.props.EnumProperty(
+        name="Align Orientation", default="AUTO",
+        items=[("AUTO", "Auto", "Estimate a rigid rotation of the source first, for meshes that are not oriented "
+                                "alike (in Full mode by short trial runs: slower)"),
+               ("NONE", "None", "Trust the objects' world orientation")])
     ann["seed"] = bpy.props.IntProperty(name="Seed", default=0, min=0, description="Seed of the random features")
     ann["device"] = bpy.props.EnumProperty(name="Device", items=DEVICE_ITEMS, default="DEFAULT")
     return ann
 
 
 SETTING_NAMES = ("mode", "transfer_uv", "uv_map", "transfer_color", "color_attribute", "transfer_vertex_groups",
-                 "arap", "arap_iterations", "iterations", "seed", "device")
+                 "arap", "arap_iterations", "iterations", "align", "seed", "device")
 
 
 class DIFFUMATCH_PG_settings(bpy.types.PropertyGroup):

@@ -2,7 +2,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from diffumatch import prepare_shape
-from diffumatch.align import candidate_rotations, estimate_rotation, orientation_score, procrustes_rotation
+from diffumatch.align import (candidate_rotations, estimate_rotation, orientation_score, plausible_rotations,
+                              probe_rotation, procrustes_rotation)
 
 
 def _angle_deg(A, B):
@@ -39,3 +40,35 @@ def test_mirrored_copy_is_detected_as_mirrored(small_creature):
     ident = np.arange(len(v))
     assert orientation_score(src, src, ident) > 0.9
     assert orientation_score(src, mir, ident) < -0.9  # vertex i <-> mirrored vertex i reverses orientation
+
+
+def _elongated(small_creature):
+    v, f = small_creature
+    return v * np.array([2.0, 1.0, 0.7]), f
+
+
+def test_plausible_candidates_keep_the_long_axis(small_creature):
+    v, f = _elongated(small_creature)
+    R = Rotation.from_euler("xyz", [50, -120, 25], degrees=True).as_matrix()
+    src, tgt = prepare_shape(v, f, k=60), prepare_shape(v @ R.T, f, k=60)
+    cands = plausible_rotations(src, tgt)
+    assert len(cands) < 24 and len(cands) % 4 == 0
+    assert min(_angle_deg(Q, R) for Q in cands) < 3.0  # the true rotation is still a candidate
+    axis = lambda s: np.linalg.eigh(np.cov(s.verts.T))[1][:, -1]  # noqa: E731  longest axis
+    for Q in cands:  # each maps the source's long axis onto the target's (up to sign)
+        assert abs(abs(axis(tgt) @ (Q @ axis(src))) - 1.0) < 1e-2
+
+
+def test_probe_runs_pick_the_rotation_of_a_rotated_copy(small_creature):
+    from diffumatch.diffusionnet import FeatureNetSettings
+    from diffumatch.prior.weights import load_prior
+    from diffumatch.zeroshot import ZeroShotSettings
+
+    v, f = _elongated(small_creature)
+    R = Rotation.from_euler("xyz", [50, -120, 25], degrees=True).as_matrix()
+    from diffumatch.demo import bend
+
+    src, tgt = prepare_shape(v, f, k=60), prepare_shape(bend(v, 0.3) @ R.T, f, k=60)
+    al = probe_rotation(src, tgt, load_prior(None, "cpu"), ZeroShotSettings(net=FeatureNetSettings(k_eig=60)), 10)
+    assert _angle_deg(al.rotation, R) < 10.0
+    assert al.n_candidates == len(al.scores) < 24

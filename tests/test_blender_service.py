@@ -169,3 +169,15 @@ def test_service_full_mode_takes_the_job_iterations(tmp_path):
     assert "Matching: optimising, step 2/2" in stages and not any("step 3/" in s for s in stages)
     assert lines[-1]["method"] == "diffumatch"
     assert np.load(tmp_path / "result.npz", allow_pickle=False)["p2p"].shape == (len(tgt["verts"]),)
+
+
+def test_service_full_mode_aligns_by_probe_runs_when_asked(tmp_path):
+    pytest.importorskip("safetensors")
+    job, _, tgt = write_job(str(tmp_path), mode="full", iterations=2, align="auto", arap={"enabled": False})
+    r, lines = run_service(job, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    stages = [ln["stage"] for ln in lines if "stage" in ln]
+    assert any(s.startswith("Matching: aligning, candidate") for s in stages)
+    job, _, _ = write_job(str(tmp_path), mode="full", align="sideways")
+    r, lines = run_service(job)
+    assert r.returncode == 2 and "align" in lines[-1]["error"] and lines[-1]["kind"] == "bad_input"

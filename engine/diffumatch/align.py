@@ -13,6 +13,15 @@ the source such that ``R @ x_source`` is expressed in the target's frame:
 3. the best candidates are refined by a rigid Procrustes fit through their map
    (ICP-like, a few rounds) and re-scored.
 
+That cheap score is weak on articulated shapes: on the first 40 SCAPE_a pairs it picks a
+candidate within 30 degrees of the true relative rotation on 21 (docs/BENCHMARKS.md). The
+full mode can afford a stronger one, :func:`probe_rotation`: a short zero-shot run (the
+real optimiser, ``probe_steps`` steps) per *plausible* candidate, scored by its relative
+properness ``L_proper / ||C_raw||^2``; the right orientation becomes proper within a few
+steps, a wrong one does not. Plausible candidates (:func:`plausible_rotations`) keep axes of
+clearly different extent in order (a standing figure's height axis maps to the target's),
+which leaves 4 to 8 of the 24.
+
 :func:`orientation_score` tells an orientation-preserving map (> 0) from a mirrored
 one (< 0) by the sign of mapped triangle normals against the source's normals.
 """
@@ -63,6 +72,57 @@ def candidate_rotations(source: PreparedShape, target: PreparedShape) -> list[np
                 continue
             out.append(Vt @ Q @ Vs.T)
     return out
+
+
+def plausible_rotations(source: PreparedShape, target: PreparedShape, ratio: float = 1.5) -> list[np.ndarray]:
+    """The candidates of :func:`candidate_rotations` that only permute axes of similar extent.
+
+    Two principal axes may swap only if their variances are within ``ratio`` of each other
+    on the source or on the target; an axis much longer than the others (a figure's height,
+    a quadruped's body length) always maps onto the corresponding target axis.
+    """
+    def variances(shape):
+        x = shape.verts - (shape.mass[:, None] * shape.verts).sum(0) / shape.mass.sum()
+        return np.sort(np.linalg.eigvalsh((shape.mass[:, None] * x).T @ x))[::-1]
+
+    vs, vt = variances(source), variances(target)
+
+    def similar(i, j):
+        return max(vs[i], vs[j]) <= ratio * min(vs[i], vs[j]) or max(vt[i], vt[j]) <= ratio * min(vt[i], vt[j])
+
+    out, cands = [], candidate_rotations(source, target)
+    for n, perm in enumerate(itertools.permutations(range(3))):
+        if all(i == p or similar(i, p) for i, p in enumerate(perm)):
+            out.extend(cands[4 * n:4 * n + 4])
+    return out
+
+
+def probe_rotation(source: PreparedShape, target: PreparedShape, prior, settings, probe_steps: int = 10,
+                   progress=None, should_cancel=None) -> Alignment:
+    """Choose among :func:`plausible_rotations` by short zero-shot runs (see module doc).
+
+    Args:
+        settings: the :class:`diffumatch.zeroshot.ZeroShotSettings` of the real run (seed,
+            network, losses); each probe runs ``probe_steps`` of it.
+        progress: optional ``progress(i, n)`` after each candidate.
+    Returns:
+        :class:`Alignment` whose ``scores`` are the candidates' relative properness.
+    """
+    import dataclasses
+
+    from .zeroshot import optimise_pair
+
+    probe = dataclasses.replace(settings, iterations=probe_steps, snapshots=(), stop_tol=0.0, final_map="raw")
+    cands = plausible_rotations(source, target)
+    scores = []
+    for i, R in enumerate(cands):
+        res = optimise_pair(source, target, prior, probe, should_cancel=should_cancel, source_rotation=R)
+        C_raw = torch.stack([res.C12, fmaps.solve_masked_fmap(res.A_tgt, res.A_src)])
+        scores.append(res.history[-1]["proper"] / float((C_raw ** 2).sum(dim=(1, 2)).mean().clamp_min(1e-12)))
+        if progress is not None:
+            progress(i + 1, len(cands))
+    best = int(np.argmin(scores))
+    return Alignment(cands[best], scores[best], scores, len(cands))
 
 
 def _coefficients(net, shape: PreparedShape, k: int, rotation: np.ndarray | None, device):

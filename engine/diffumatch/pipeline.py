@@ -12,6 +12,8 @@ Methods (also the ``bench`` method names):
 """
 from __future__ import annotations
 
+import dataclasses
+
 import time
 from dataclasses import dataclass, field
 from typing import Callable
@@ -54,6 +56,7 @@ class MatchSettings:
     prior_path: str | None = None  # safetensors of the denoiser (None: the shipped weights)
     zero_shot: "ZeroShotSettings" = field(default_factory=lambda: _zero_shot_defaults())
     align: str = "none"            # "auto": estimate a rigid source rotation first (align.py)
+    align_probe_steps: int = 10    # full mode: choose the rotation by short runs of this many steps (0: cheap score)
     net: FeatureNetSettings = field(default_factory=FeatureNetSettings)
     seed: int = 0
     device: str = "cpu"
@@ -247,7 +250,19 @@ def match(source: PreparedShape, target: PreparedShape, method: str = "ini-zoomo
             from .align import estimate_rotation
 
             t1 = time.perf_counter()
-            rotation = estimate_rotation(source, target, prior, settings.seed, device=settings.device).rotation
+            if method == "diffumatch" and settings.align_probe_steps > 0:
+                from .align import probe_rotation
+
+                zs = dataclasses.replace(settings.zero_shot, seed=settings.seed, device=settings.device)
+
+                def probe_progress(i, n):
+                    if progress:
+                        progress(f"aligning, candidate {i}/{n}", 0.1 * i / n)
+
+                rotation = probe_rotation(source, target, prior, zs, settings.align_probe_steps, probe_progress,
+                                          should_cancel).rotation
+            else:
+                rotation = estimate_rotation(source, target, prior, settings.seed, device=settings.device).rotation
             t_align = time.perf_counter() - t1
             if progress:
                 progress("align", 0.1)

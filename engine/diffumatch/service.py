@@ -14,6 +14,7 @@ Job file (JSON; paths relative to the job file's folder)::
      "mode": "fast",                      # a SERVICE_MODES key or any pipeline method name
      "seed": 0, "device": "cpu", "cache_dir": "",
      "iterations": 50,                    # full mode: zero-shot optimisation steps (optional)
+     "align": "auto" | "none",            # rigid pre-alignment of the source (optional, default none)
      "transfer": {"uv": true, "color": "POINT" | "CORNER" | null, "vertex_groups": ["Arm", ...]},
      "arap": {"enabled": true, "iterations": 20}}
 
@@ -242,6 +243,9 @@ def run_job(job: dict, progress: Progress) -> dict:
     settings = MatchSettings(seed=int(job.get("seed", 0)), device=str(job.get("device") or "cpu"))
     if job.get("iterations"):
         settings.zero_shot.iterations = int(job["iterations"])
+    settings.align = str(job.get("align") or "none")
+    if settings.align not in ("auto", "none"):
+        raise ServiceError(f"align must be 'auto' or 'none', not '{settings.align}'", "bad_input")
 
     def match_progress(stage, frac):
         if stage != "done":

@@ -35,6 +35,22 @@ def rotated_copy(path: str, rotation: np.ndarray, cache_dir: str | None):
                          name=os.path.splitext(os.path.basename(path))[0] + "-rotated")
 
 
+def alignment_error_deg(rotation: np.ndarray, S, T, vts_s: np.ndarray, vts_t: np.ndarray) -> float:
+    """Angle (degrees) between a chosen source rotation and the ground-truth rigid fit.
+
+    The reference is the proper rotation best aligning the source's ground-truth points with
+    the target's (Kabsch on the landmark pairs, on the prepared shapes); it measures how far
+    the alignment step's choice is from the shapes' true relative orientation.
+    """
+    from ..align import procrustes_rotation
+
+    vs, vt = S.mesh.vertex_map[vts_s], T.mesh.vertex_map[vts_t]
+    keep = (vs >= 0) & (vt >= 0)
+    R_gt = procrustes_rotation(S.verts[vs[keep]], T.verts[vt[keep]], np.ones(int(keep.sum())))
+    cos = (np.trace(np.asarray(rotation).T @ R_gt) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+
+
 def _snapshot_errors(corr, S, T, settings: MatchSettings, vts_s, vts_t, geo, final_error: float) -> dict:
     """Errors x100 of the snapshot maps of a full-mode match, each refined by ZoomOut.
 
@@ -128,6 +144,8 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
             rec = {"source": src, "target": tgt, "error_x100": error, "seconds": seconds,
                    **(_snapshot_errors(corr, S, T, settings, vts_s, vts_t, geo, error) if snapshot_eval else {}),
                    "orientation": corr.orientation,
+                   **({"align_error_deg": round(alignment_error_deg(corr.rotation, S, T, vts_s, vts_t), 2)}
+                      if settings.align == "auto" else {}),
                    "timings": {k: round(v, 4) for k, v in corr.timings.items()},
                    "pck": pck_curve(errs, PCK_THRESHOLDS).round(4).tolist()}
             out.write(json.dumps(rec) + "\n")
@@ -147,6 +165,10 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
         "pck": pck.round(4).tolist(),
     }
     snap_keys = sorted({k for r in records for k in r.get("snapshots", {})}, key=lambda k: (int(k.split("-")[0]), k))
+    align_errs = [r["align_error_deg"] for r in records if "align_error_deg" in r]
+    if align_errs:  # pairs whose chosen rotation is over 30 degrees from the ground-truth fit
+        summary["align_wrong_pairs"] = int(sum(a > 30 for a in align_errs))
+        summary["align_median_error_deg"] = float(np.median(align_errs))
     if snap_keys:
         summary["snapshot_mean_error_x100"] = {k: float(np.mean([r["snapshots"][k] for r in records
                                                                  if k in r.get("snapshots", {})])) for k in snap_keys}
