@@ -113,6 +113,15 @@ def test_bench_cli_end_to_end(tmp_path, small_creature):
     cmd2 = cmd[:-2] + ["--pairs", str(tmp_path / "pairs.txt"), "--out", str(tmp_path / "out2"), "--docs", ""]
     subprocess.run(cmd2, check=True, timeout=300)
     assert json.load(open(tmp_path / "out2" / "summary.json"))["n_pairs"] == 1
+    # rotated targets + alignment: each pair records the chosen rotation's angle to the truth
+    cmd3 = cmd[:-2] + ["--rotate-target", "0", "--align", "auto", "--limit", "1", "--out", str(tmp_path / "out3")]
+    subprocess.run(cmd3, check=True, timeout=300)
+    rec = json.loads(open(tmp_path / "out3" / "pairs.jsonl").readline())
+    assert 0.0 <= rec["align_error_deg"] <= 180.0
+    summary3 = json.load(open(tmp_path / "out3" / "summary.json"))
+    assert summary3["align_wrong_pairs"] in (0, 1) and summary3["method"] == "ini-zoomout-resolvent-rotated"
+    md = (docs / "BENCHMARKS.md").read_text()
+    assert "| TOY | ini-zoomout-resolvent-rotated | unordered | 1 |" in md and "## Alignment: chosen source" in md
 
 
 def test_match_cli(tmp_path):

@@ -98,7 +98,7 @@ def cmd_match(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    from .bench.report import append_accuracy_row, append_snapshot_row, write_json
+    from .bench.report import append_accuracy_row, append_alignment_row, append_snapshot_row, write_json
     from .bench.run import run_benchmark
 
     ds_name = os.path.basename(os.path.abspath(args.data).rstrip("/"))
@@ -120,6 +120,8 @@ def cmd_bench(args) -> int:
         append_accuracy_row(os.path.join(args.docs, "BENCHMARKS.md"), summary, summary["command"])
         if summary.get("snapshot_mean_error_x100"):
             append_snapshot_row(os.path.join(args.docs, "BENCHMARKS.md"), summary, summary["command"])
+        if "align_wrong_pairs" in summary:
+            append_alignment_row(os.path.join(args.docs, "BENCHMARKS.md"), summary, summary["command"])
         write_json(os.path.join(args.docs, "bench", f"{summary['dataset']}__{label}{suffix}.json"), summary)
         print(f"  recorded in {os.path.join(args.docs, 'BENCHMARKS.md')}")
     return 0

@@ -110,6 +110,20 @@ def append_snapshot_row(md_path: str, summary: dict, command: str) -> None:
         summary["date"], summary["git_rev"], f"`{command}`"])
 
 
+ALIGN_TABLE = ("alignment", "Alignment: chosen source rotation vs the ground-truth rigid fit (issue 7)",
+               ["dataset", "method", "protocol", "pairs", "wrong picks (> 30 deg)", "median angle error (deg)",
+                "median alignment s", "mean error x100", "date", "git", "command"])
+
+
+def append_alignment_row(md_path: str, summary: dict, command: str) -> None:
+    """One row of the alignment table (``bench --align auto``; the angle needs ground truth)."""
+    append_row(md_path, ALIGN_TABLE, [
+        summary["dataset"], summary["method"], summary["protocol"], summary["n_pairs"],
+        summary["align_wrong_pairs"], f"{summary['align_median_error_deg']:.1f}",
+        f"{summary.get('median_align_seconds', float('nan')):.2f}", f"{summary['mean_error_x100']:.2f}",
+        summary["date"], summary["git_rev"], f"`{command}`"])
+
+
 def write_json(path: str, obj) -> None:
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     with open(path, "w") as fh:

@@ -169,6 +169,7 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
     if align_errs:  # pairs whose chosen rotation is over 30 degrees from the ground-truth fit
         summary["align_wrong_pairs"] = int(sum(a > 30 for a in align_errs))
         summary["align_median_error_deg"] = float(np.median(align_errs))
+        summary["median_align_seconds"] = float(np.median([r["timings"].get("align", np.nan) for r in records]))
     if snap_keys:
         summary["snapshot_mean_error_x100"] = {k: float(np.mean([r["snapshots"][k] for r in records
                                                                  if k in r.get("snapshots", {})])) for k in snap_keys}
