@@ -22,8 +22,10 @@ fi
 # Blender for the extension's tests and demo: the PyPI bpy module in its own venv. bpy 4.2
 # (the oldest Blender the extension supports, an LTS) needs Python 3.11 exactly.
 # DIFFUMATCH_SKIP_BLENDER=1 skips it (the Blender tests then skip, except under CI).
+# DIFFUMATCH_BPY_PIN picks another release, e.g. "bpy==5.0.1" with its own
+# DIFFUMATCH_BLENDER_VENV (4.5 and 5.0 pin numpy < 2; the engine keeps its own venv).
 bvenv="${DIFFUMATCH_BLENDER_VENV:-$here/.venv-blender}"
-bpy_pin="bpy==4.2.23"
+bpy_pin="${DIFFUMATCH_BPY_PIN:-bpy==4.2.23}"
 if [ -z "${DIFFUMATCH_SKIP_BLENDER:-}" ] && [ ! -f "$bvenv/.bpy-installed-$bpy_pin" ]; then
   bpy_base="${BLENDER_PYTHON_BASE:-$(command -v python3.11 || true)}"
   if [ -z "$bpy_base" ]; then
