@@ -4,8 +4,9 @@ The zero-shot pipelines feed XYZ coordinates to DiffusionNet, so they assume the
 two shapes share an orientation. :func:`estimate_rotation` finds a rotation R of
 the source such that ``R @ x_source`` is expressed in the target's frame:
 
-1. candidates: the 24 proper rotations that map the source's principal axes onto
-   the target's (axis permutations x sign flips with det = +1);
+1. candidates: the proper rotations that map the source's principal axes onto
+   the target's (axis permutations x sign flips with det = +1, 24 in all), keeping
+   only the plausible ones (:func:`plausible_rotations`, 4 to 24);
 2. each candidate is scored by the pipeline itself: the properness residual
    ``||C_raw - C_proper||^2 / ||C_raw||^2`` of a cheap map (small random
    DiffusionNet, raw 30x30 map, masked solve, ZoomOut 30->40). A map that is
@@ -20,7 +21,7 @@ real optimiser, ``probe_steps`` steps) per *plausible* candidate, scored by its 
 properness ``L_proper / ||C_raw||^2``; the right orientation becomes proper within a few
 steps, a wrong one does not. Plausible candidates (:func:`plausible_rotations`) keep axes of
 clearly different extent in order (a standing figure's height axis maps to the target's),
-which leaves 4 to 8 of the 24.
+which leaves 4 or 8 of the 24 for figures and animals (all 24 for a near-isotropic blob).
 
 :func:`orientation_score` tells an orientation-preserving map (> 0) from a mirrored
 one (< 0) by the sign of mapped triangle normals against the source's normals.
@@ -174,7 +175,7 @@ def estimate_rotation(source: PreparedShape, target: PreparedShape, prior=None, 
         return _scored_map(_coefficients(net, source, k, R, device), A_t, source, target, prior, k, k_proper,
                            device)
 
-    cands = candidate_rotations(source, target)
+    cands = plausible_rotations(source, target)
     scored = [(score(R), R) for R in cands]
     order = np.argsort([s[0][0] for s in scored])
     best_res, best_R = np.inf, np.eye(3)
