@@ -18,8 +18,9 @@ That cheap score is weak on articulated shapes: on the first 40 SCAPE_a pairs it
 candidate within 30 degrees of the true relative rotation on 21 (docs/BENCHMARKS.md). The
 full mode can afford a stronger one, :func:`probe_rotation`: a short zero-shot run (the
 real optimiser, ``probe_steps`` steps) per *plausible* candidate, scored by its relative
-properness ``L_proper / ||C_raw||^2``; the right orientation becomes proper within a few
-steps, a wrong one does not. Plausible candidates (:func:`plausible_rotations`) keep axes of
+properness ``L_proper / ||C_raw||^2``; the right orientation usually becomes proper within
+a few steps and a wrong one does not (not always: a front/back-swapped run can look more
+proper than the right one; the alignment table in docs/BENCHMARKS.md counts wrong picks). Plausible candidates (:func:`plausible_rotations`) keep axes of
 clearly different extent in order (a standing figure's height axis maps to the target's),
 which leaves 4 or 8 of the 24 for figures and animals (all 24 for a near-isotropic blob).
 
@@ -99,8 +100,13 @@ def plausible_rotations(source: PreparedShape, target: PreparedShape, ratio: flo
 
 
 def probe_rotation(source: PreparedShape, target: PreparedShape, prior, settings, probe_steps: int = 10,
-                   progress=None, should_cancel=None) -> Alignment:
+                   progress=None, should_cancel=None, refine: bool = True) -> Alignment:
     """Choose among :func:`plausible_rotations` by short zero-shot runs (see module doc).
+
+    The principal-axis candidates are only as good as the axes (pose changes tilt them by
+    20-30 degrees), so with ``refine`` the winner is corrected by a rigid Procrustes fit
+    through its own map (ZoomOut 30 -> 60 of the probe's map), unless that fit turns it by
+    more than 45 degrees (then the map is too poor to trust).
 
     Args:
         settings: the :class:`diffumatch.zeroshot.ZeroShotSettings` of the real run (seed,
@@ -115,15 +121,30 @@ def probe_rotation(source: PreparedShape, target: PreparedShape, prior, settings
 
     probe = dataclasses.replace(settings, iterations=probe_steps, snapshots=(), stop_tol=0.0, final_map="raw")
     cands = plausible_rotations(source, target)
-    scores = []
+    scores, maps = [], []
     for i, R in enumerate(cands):
         res = optimise_pair(source, target, prior, probe, should_cancel=should_cancel, source_rotation=R)
         C_raw = torch.stack([res.C12, fmaps.solve_masked_fmap(res.A_tgt, res.A_src)])
         scores.append(res.history[-1]["proper"] / float((C_raw ** 2).sum(dim=(1, 2)).mean().clamp_min(1e-12)))
+        maps.append(res.C12)
         if progress is not None:
             progress(i + 1, len(cands))
     best = int(np.argmin(scores))
-    return Alignment(cands[best], scores[best], scores, len(cands))
+    R = cands[best]
+    if refine:
+        ops_s, ops_t = source.torch_ops(settings.device), target.torch_ops(settings.device)
+        k_end = min(60, ops_s["evecs"].shape[1], ops_t["evecs"].shape[1])
+        _, p2p = fmaps.zoomout(maps[best], ops_s["evecs"][:, :k_end], ops_t["evecs"][:, :k_end], ops_t["mass"],
+                               k_end, step=10)
+        R_fit = procrustes_rotation(source.verts[p2p.cpu().numpy()], target.verts, target.mass)
+        if rotation_angle_deg(R_fit, R) <= 45.0:
+            R = R_fit
+    return Alignment(R, scores[best], scores, len(cands))
+
+
+def rotation_angle_deg(A: np.ndarray, B: np.ndarray) -> float:
+    """Angle (degrees) of the rotation taking A to B."""
+    return float(np.degrees(np.arccos(np.clip((np.trace(A.T @ B) - 1.0) / 2.0, -1.0, 1.0))))
 
 
 def _coefficients(net, shape: PreparedShape, k: int, rotation: np.ndarray | None, device):
