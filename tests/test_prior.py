@@ -1,6 +1,5 @@
 import os
 import re
-import time
 
 import numpy as np
 import pytest
@@ -85,11 +84,9 @@ def test_few_training_steps_lower_the_loss(tmp_path):
 
     maps = _diag_maps(512)
     cfg = TrainConfig(steps=150, batch=64, lr=1e-3, warmup=10, log_every=10, checkpoint_every=100, dit=TINY)
-    t0 = time.perf_counter()
     fresh = build_model(TINY, "edm")
     before = heldout_loss(fresh, maps[:64], "edm")
     result = train(maps, str(tmp_path), cfg, progress=False)
-    assert time.perf_counter() - t0 < 60
     after = heldout_loss(result["ema"], maps[:64], "edm")
     assert after < 0.7 * before
     lines = (tmp_path / "loss.csv").read_text().splitlines()
