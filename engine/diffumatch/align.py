@@ -30,7 +30,7 @@ one (< 0) by the sign of mapped triangle normals against the source's normals.
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -51,12 +51,16 @@ class Alignment:
     n_candidates: int
 
 
+def _principal_frame(shape: PreparedShape) -> tuple[np.ndarray, np.ndarray]:
+    """(variances (3,), axes (3, 3) as columns), area-weighted, largest variance first."""
+    x = shape.verts - (shape.mass[:, None] * shape.verts).sum(0) / shape.mass.sum()
+    w, v = np.linalg.eigh((shape.mass[:, None] * x).T @ x)
+    return w[::-1], v[:, ::-1]
+
+
 def principal_axes(shape: PreparedShape) -> np.ndarray:
     """(3, 3) area-weighted principal axes as columns (largest variance first), det +1."""
-    x = shape.verts - (shape.mass[:, None] * shape.verts).sum(0) / shape.mass.sum()
-    cov = (shape.mass[:, None] * x).T @ x
-    w, v = np.linalg.eigh(cov)
-    v = v[:, ::-1]
+    v = _principal_frame(shape)[1].copy()
     if np.linalg.det(v) < 0:
         v[:, 2] *= -1
     return v
@@ -83,16 +87,13 @@ def plausible_rotations(source: PreparedShape, target: PreparedShape, ratio: flo
     on the source or on the target; an axis much longer than the others (a figure's height,
     a quadruped's body length) always maps onto the corresponding target axis.
     """
-    def variances(shape):
-        x = shape.verts - (shape.mass[:, None] * shape.verts).sum(0) / shape.mass.sum()
-        return np.sort(np.linalg.eigvalsh((shape.mass[:, None] * x).T @ x))[::-1]
-
-    vs, vt = variances(source), variances(target)
+    vs, vt = _principal_frame(source)[0], _principal_frame(target)[0]
 
     def similar(i, j):
         return max(vs[i], vs[j]) <= ratio * min(vs[i], vs[j]) or max(vt[i], vt[j]) <= ratio * min(vt[i], vt[j])
 
     out, cands = [], candidate_rotations(source, target)
+    # candidate_rotations lists, per axis permutation in this order, its 4 proper sign patterns
     for n, perm in enumerate(itertools.permutations(range(3))):
         if all(i == p or similar(i, p) for i, p in enumerate(perm)):
             out.extend(cands[4 * n:4 * n + 4])
@@ -115,11 +116,9 @@ def probe_rotation(source: PreparedShape, target: PreparedShape, prior, settings
     Returns:
         :class:`Alignment` whose ``scores`` are the candidates' relative properness.
     """
-    import dataclasses
-
     from .zeroshot import optimise_pair
 
-    probe = dataclasses.replace(settings, iterations=probe_steps, snapshots=(), stop_tol=0.0, final_map="raw")
+    probe = replace(settings, iterations=probe_steps, snapshots=(), stop_tol=0.0, final_map="raw")
     cands = plausible_rotations(source, target)
     scores, maps = [], []
     for i, R in enumerate(cands):

@@ -12,10 +12,8 @@ Methods (also the ``bench`` method names):
 """
 from __future__ import annotations
 
-import dataclasses
-
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import numpy as np
@@ -253,7 +251,7 @@ def match(source: PreparedShape, target: PreparedShape, method: str = "ini-zoomo
             if method == "diffumatch" and settings.align_probe_steps > 0:
                 from .align import probe_rotation
 
-                zs = dataclasses.replace(settings.zero_shot, seed=settings.seed, device=settings.device)
+                zs = replace(settings.zero_shot, seed=settings.seed, device=settings.device)
 
                 def probe_progress(i, n):
                     if progress:

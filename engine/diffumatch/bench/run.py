@@ -42,13 +42,12 @@ def alignment_error_deg(rotation: np.ndarray, S, T, vts_s: np.ndarray, vts_t: np
     the target's (Kabsch on the landmark pairs, on the prepared shapes); it measures how far
     the alignment step's choice is from the shapes' true relative orientation.
     """
-    from ..align import procrustes_rotation
+    from ..align import procrustes_rotation, rotation_angle_deg
 
     vs, vt = S.mesh.vertex_map[vts_s], T.mesh.vertex_map[vts_t]
     keep = (vs >= 0) & (vt >= 0)
     R_gt = procrustes_rotation(S.verts[vs[keep]], T.verts[vt[keep]], np.ones(int(keep.sum())))
-    cos = (np.trace(np.asarray(rotation).T @ R_gt) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+    return rotation_angle_deg(np.asarray(rotation), R_gt)
 
 
 def _snapshot_errors(corr, S, T, settings: MatchSettings, vts_s, vts_t, geo, final_error: float) -> dict:
