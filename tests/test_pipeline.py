@@ -122,6 +122,13 @@ def test_bench_cli_end_to_end(tmp_path, small_creature):
     assert summary3["align_wrong_pairs"] in (0, 1) and summary3["method"] == "ini-zoomout-resolvent-rotated"
     md = (docs / "BENCHMARKS.md").read_text()
     assert "| TOY | ini-zoomout-resolvent-rotated | unordered | 1 |" in md and "## Alignment: chosen source" in md
+    # the ground-truth rigid fit (diagnostic) undoes the target's rotation
+    cmd4 = cmd[:-2] + ["--rotate-target", "0", "--gt-align", "--limit", "1", "--out", str(tmp_path / "out4"),
+                       "--docs", ""]
+    subprocess.run(cmd4, check=True, timeout=300)
+    summary4 = json.load(open(tmp_path / "out4" / "summary.json"))
+    assert summary4["method"] == "ini-zoomout-resolvent-rotated-gtaligned" and summary4["gt_align"]
+    assert summary4["mean_error_x100"] < 5
 
 
 def test_match_cli(tmp_path):

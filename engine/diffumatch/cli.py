@@ -103,14 +103,15 @@ def cmd_bench(args) -> int:
 
     ds_name = os.path.basename(os.path.abspath(args.data).rstrip("/"))
     # a variant of the method (rotated targets, another prior or an ablation) gets its own
-    # row label and summary file: METHOD[-rotated][@TAG], plus -limitN for partial runs
-    label = args.method + ("-rotated" if args.rotate_target is not None else "") + (f"@{args.tag}" if args.tag else "")
+    # row label and summary file: METHOD[-rotated][-gtaligned][@TAG], plus -limitN for partial runs
+    label = (args.method + ("-rotated" if args.rotate_target is not None else "")
+             + ("-gtaligned" if args.gt_align else "") + (f"@{args.tag}" if args.tag else ""))
     suffix = f"-limit{args.limit}" if args.limit else ""
     out = args.out or os.path.join("bench_out", f"{ds_name}__{label}{suffix}")
     summary = run_benchmark(args.data, args.method, out, protocol=args.pairs, limit=args.limit,
                             settings=_settings(args), cache_dir=args.cache, resume=args.resume,
                             show_progress=not args.quiet, rotate_target=args.rotate_target,
-                            snapshot_eval=args.snapshot_eval)
+                            snapshot_eval=args.snapshot_eval, gt_align=args.gt_align)
     summary["method"] = label
     summary["command"] = "diffumatch " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     write_json(os.path.join(out, "summary.json"), summary)
@@ -239,6 +240,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="rotate each target by a random rotation (uniform on SO(3)) before matching")
     b.add_argument("--snapshot-eval", action="store_true",
                    help="diffumatch: also score the raw/masked maps at ZeroShotSettings.snapshots and k=128")
+    b.add_argument("--gt-align", action="store_true",
+                   help="diagnostic: rotate each source by the ground-truth rigid fit first (label -gtaligned)")
     b.add_argument("--tag", default=None, help="label of a variant (e.g. another prior): method@TAG in reports")
     common(b)
     b.set_defaults(func=cmd_bench)

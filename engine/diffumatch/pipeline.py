@@ -219,7 +219,8 @@ NEEDS_PRIOR = ("ini-zoomout-diffmask", "diffumatch")
 
 def match(source: PreparedShape, target: PreparedShape, method: str = "ini-zoomout-resolvent",
           settings: MatchSettings | None = None, progress: ProgressFn | None = None,
-          should_cancel: Callable[[], bool] | None = None, prior=None) -> Correspondence:
+          should_cancel: Callable[[], bool] | None = None, prior=None,
+          source_rotation: np.ndarray | None = None) -> Correspondence:
     """Compute a dense correspondence from ``source`` to ``target``.
 
     Args:
@@ -229,6 +230,8 @@ def match(source: PreparedShape, target: PreparedShape, method: str = "ini-zoomo
             returning True raises :class:`Cancelled`.
         prior: the loaded denoiser for methods that need one (default: load
             ``settings.prior_path`` or the shipped weights; pass it to reuse across pairs).
+        source_rotation: (3, 3) a known rotation of the source's XYZ features onto the
+            target's frame (e.g. the benchmark's ground-truth fit); replaces ``settings.align``.
     Returns:
         :class:`Correspondence` with ``p2p`` target -> source on clean vertices.
     """
@@ -243,8 +246,10 @@ def match(source: PreparedShape, target: PreparedShape, method: str = "ini-zoomo
             from .prior.weights import load_prior
 
             prior = load_prior(settings.prior_path, settings.device)
-        rotation, t_align = None, 0.0
-        if settings.align == "auto":
+        if settings.align not in ("auto", "none"):
+            raise ValueError(f"align must be 'auto' or 'none', not '{settings.align}'")
+        rotation, t_align = source_rotation, 0.0
+        if rotation is None and settings.align == "auto":
             from .align import estimate_rotation
 
             t1 = time.perf_counter()
@@ -264,8 +269,6 @@ def match(source: PreparedShape, target: PreparedShape, method: str = "ini-zoomo
             t_align = time.perf_counter() - t1
             if progress:
                 progress("align", 0.1)
-        elif settings.align != "none":
-            raise ValueError(f"align must be 'auto' or 'none', not '{settings.align}'")
         if method == "diffumatch":
             out = zero_shot(source, target, settings, prior, progress, should_cancel, rotation)
         else:

@@ -35,19 +35,24 @@ def rotated_copy(path: str, rotation: np.ndarray, cache_dir: str | None):
                          name=os.path.splitext(os.path.basename(path))[0] + "-rotated")
 
 
-def alignment_error_deg(rotation: np.ndarray, S, T, vts_s: np.ndarray, vts_t: np.ndarray) -> float:
-    """Angle (degrees) between a chosen source rotation and the ground-truth rigid fit.
+def ground_truth_rotation(S, T, vts_s: np.ndarray, vts_t: np.ndarray) -> np.ndarray:
+    """(3, 3) the proper rotation best aligning the source's landmarks with the target's.
 
-    The reference is the proper rotation best aligning the source's ground-truth points with
-    the target's (Kabsch on the landmark pairs, on the prepared shapes); it measures how far
-    the alignment step's choice is from the shapes' true relative orientation.
+    Kabsch on the ground-truth landmark pairs of the prepared (centred, unit-area) shapes:
+    the shapes' true relative orientation, as far as one rigid motion can express it.
     """
-    from ..align import procrustes_rotation, rotation_angle_deg
+    from ..align import procrustes_rotation
 
     vs, vt = S.mesh.vertex_map[vts_s], T.mesh.vertex_map[vts_t]
     keep = (vs >= 0) & (vt >= 0)
-    R_gt = procrustes_rotation(S.verts[vs[keep]], T.verts[vt[keep]], np.ones(int(keep.sum())))
-    return rotation_angle_deg(np.asarray(rotation), R_gt)
+    return procrustes_rotation(S.verts[vs[keep]], T.verts[vt[keep]], np.ones(int(keep.sum())))
+
+
+def alignment_error_deg(rotation: np.ndarray, S, T, vts_s: np.ndarray, vts_t: np.ndarray) -> float:
+    """Angle (degrees) between a chosen source rotation and :func:`ground_truth_rotation`."""
+    from ..align import rotation_angle_deg
+
+    return rotation_angle_deg(np.asarray(rotation), ground_truth_rotation(S, T, vts_s, vts_t))
 
 
 def _snapshot_errors(corr, S, T, settings: MatchSettings, vts_s, vts_t, geo, final_error: float) -> dict:
@@ -78,7 +83,8 @@ def _snapshot_errors(corr, S, T, settings: MatchSettings, vts_s, vts_t, geo, fin
 def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None = None,
                   limit: int | None = None, settings: MatchSettings | None = None,
                   cache_dir: str | None = None, resume: bool = False, show_progress: bool = True,
-                  rotate_target: int | None = None, snapshot_eval: bool = False) -> dict:
+                  rotate_target: int | None = None, snapshot_eval: bool = False,
+                  gt_align: bool = False) -> dict:
     """Match every pair, write ``out_dir/pairs.jsonl``, ``summary.json`` and ``pck.png``.
 
     ``rotate_target``: a seed; each pair's target is rotated by a uniform random rotation
@@ -88,6 +94,10 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
     ``snapshot_eval`` (full mode): each pair's record also gets ``snapshots``, the error of
     the raw and the masked map after each recorded step count, refined like the final map,
     and ``final_k128``, the final map refined to 128 instead of k_final (the reference's size).
+
+    ``gt_align`` (a diagnostic, never a method): the source is rotated by the ground-truth
+    rigid fit (:func:`ground_truth_rotation`) before matching, as the reference code does for
+    non-isometric pairs; it measures what orientation alone costs a method.
 
     ``seconds`` per pair is the matching time with both shapes already prepared
     (bases come from the cache after a shape's first use; preparation is timed separately).
@@ -132,11 +142,12 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
             S, T = shape(src), shape(tgt)
             if rotate_target is not None:
                 T = rotated_copy(ds.shapes[tgt], random_rotation(rotate_target, len(records)), cache_dir)
+            vts_s, vts_t = ds.vts(src), ds.vts(tgt)
+            R_gt = ground_truth_rotation(S, T, vts_s, vts_t) if gt_align else None
             t0 = time.perf_counter()
-            corr = match(S, T, method, settings, prior=prior)
+            corr = match(S, T, method, settings, prior=prior, source_rotation=R_gt)
             seconds = time.perf_counter() - t0
             p2p = p2p_on_input_meshes(corr, S, T)
-            vts_s, vts_t = ds.vts(src), ds.vts(tgt)
             geo = geodesic_table(ds.shapes[src], vts_s, cache_dir)
             errs = geodesic_errors(p2p, vts_s, vts_t, geo)
             error = float(errs.mean() * 100)
@@ -144,7 +155,7 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
                    **(_snapshot_errors(corr, S, T, settings, vts_s, vts_t, geo, error) if snapshot_eval else {}),
                    "orientation": corr.orientation,
                    **({"align_error_deg": round(alignment_error_deg(corr.rotation, S, T, vts_s, vts_t), 2)}
-                      if settings.align == "auto" else {}),
+                      if settings.align == "auto" and not gt_align else {}),
                    "timings": {k: round(v, 4) for k, v in corr.timings.items()},
                    "pck": pck_curve(errs, PCK_THRESHOLDS).round(4).tolist()}
             out.write(json.dumps(rec) + "\n")
@@ -160,7 +171,7 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
         "median_prepare_seconds": float(statistics.median(prep_seconds.values())) if prep_seconds else 0.0,
         "peak_rss_mb": peak_rss_mb(), "machine": machine_description(), "date": today(),
         "git_rev": git_revision(os.path.dirname(os.path.abspath(__file__))),
-        "settings": dataclasses.asdict(settings), "rotate_target": rotate_target, "pck_thresholds": PCK_THRESHOLDS.round(5).tolist(),
+        "settings": dataclasses.asdict(settings), "rotate_target": rotate_target, "gt_align": gt_align, "pck_thresholds": PCK_THRESHOLDS.round(5).tolist(),
         "pck": pck.round(4).tolist(),
     }
     snap_keys = sorted({k for r in records for k in r.get("snapshots", {})}, key=lambda k: (int(k.split("-")[0]), k))
