@@ -71,6 +71,21 @@ def test_precise_map_on_a_match_lands_near_the_vertex_map():
     _check_pmap(rev, S.n_verts, len(T.faces))
 
 
+def test_precise_map_lands_closer_than_the_vertex_map_on_a_resampled_copy(small_creature):
+    from diffumatch import match
+    from diffumatch.bench.outputs_bench import midpoint_subdivision
+    from diffumatch.outputs.proxy import decimate
+
+    S = prepare_shape(*small_creature)
+    t_in, t_f = decimate(*midpoint_subdivision(S.verts, S.faces), S.n_verts)
+    T = prepare_shape(t_in, t_f)
+    truth = project_to_surface(t_in[T.mesh.input_index], S.verts, S.faces).points(S.verts)
+    corr = match(S, T)
+    err_vertex = np.linalg.norm(S.verts[corr.p2p] - truth, axis=1)
+    err_precise = np.linalg.norm(precise_map(S, T, corr.fmap).points(S.verts) - truth, axis=1)
+    assert np.median(err_precise) < 0.8 * np.median(err_vertex)
+
+
 # ------------------------------------------------------------------- transfers
 
 

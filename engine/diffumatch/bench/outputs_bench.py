@@ -32,6 +32,9 @@ RECON_TABLE = ("outputs-recon", "Correspondence outputs: reconstruction in the s
 SEAM_TABLE = ("outputs-seams", "Correspondence outputs: UV transfer across seams (issue 4)",
               ["pair", "layout", "transfer", "stretched faces %", "target faces", "date", "git", "machine",
                "command"])
+PRECISE_TABLE = ("outputs-precise", "Correspondence outputs: precise vs vertex-to-vertex landing (issue 4)",
+                 ["dataset", "target", "shapes", "mean edge x100", "vertex map: mean / median x100",
+                  "precise map: mean / median x100", "date", "git", "machine", "command"])
 TIMING_TABLE = ("outputs-timings", "Correspondence outputs: timings (issue 4)",
                 ["what", "size", "median s", "target s", "peak RSS MB", "date", "git", "machine", "command"])
 
@@ -231,6 +234,51 @@ def reconstruction_part(data_dir: str, n_pairs: int, cache_dir=None, log=print) 
             "arap_seconds": arap_times, "precise_seconds": precise_times, "n_target_verts": int(T.n_verts)}
 
 
+def midpoint_subdivision(verts: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """1-to-4 split of every triangle at its edge midpoints (new points lie on the surface)."""
+    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    uniq, inv = np.unique(edges, axis=0, return_inverse=True)
+    m = inv.reshape(3, -1) + len(verts)  # midpoints of the edges (01, 12, 20) of each face
+    a, b, c = faces[:, 0], faces[:, 1], faces[:, 2]
+    new_f = np.concatenate([np.stack([a, m[0], m[2]], 1), np.stack([b, m[1], m[0]], 1),
+                            np.stack([c, m[2], m[1]], 1), np.stack([m[0], m[1], m[2]], 1)])
+    return np.concatenate([verts, verts[uniq].mean(axis=1)]), new_f
+
+
+def precise_part(data_dir: str, n_shapes: int, cache_dir=None, log=print) -> dict:
+    """Where target vertices land on the source: precise map vs vertex map, against the truth.
+
+    The target is the source itself resampled (midpoint subdivision, then quadric
+    decimation back to the source's vertex count), so its vertices lie at arbitrary
+    places on (or within decimation error of) the source surface and the true landing
+    point of each is its closest point on the source. The map comes from the fast
+    axiomatic match; distances are on the unit-area source (x100).
+    """
+    from ..outputs.proxy import decimate, mean_edge_length
+    from .datasets import Dataset
+
+    ds = Dataset.from_folder(data_dir)
+    names = sorted(ds.shapes)[-20:][:n_shapes] if ds.name.startswith("FAUST") else sorted(ds.shapes)[:n_shapes]
+    rows = []
+    for name in names:
+        S = prepare_shape(*load_mesh(ds.shapes[name]), name=name, cache_dir=cache_dir)
+        t_in, t_f = decimate(*midpoint_subdivision(S.verts, S.faces), S.n_verts)
+        T = prepare_shape(t_in, t_f, name=f"{name}-resampled", cache_dir=cache_dir)
+        truth = project_to_surface(t_in[T.mesh.input_index], S.verts, S.faces).points(S.verts)
+        corr = match(S, T, "ini-zoomout-resolvent")
+        landing = {"vertex": S.verts[corr.p2p], "precise": precise_map(S, T, corr.fmap).points(S.verts)}
+        err = {k: np.linalg.norm(v - truth, axis=1) for k, v in landing.items()}
+        row = {"source": name, "n_target": int(T.n_verts), "edge": mean_edge_length(S.verts, S.faces),
+               **{f"{k}_mean": float(e.mean()) for k, e in err.items()},
+               **{f"{k}_median": float(np.median(e)) for k, e in err.items()}}
+        log(f"  {name}: vertex map {100 * row['vertex_mean']:.3f} / {100 * row['vertex_median']:.3f}, "
+            f"precise {100 * row['precise_mean']:.3f} / {100 * row['precise_median']:.3f} (mean / median x100)")
+        rows.append(row)
+    return {"dataset": ds.name, "per_shape": rows,
+            **{k: float(np.mean([r[k] for r in rows])) for k in
+               ("edge", "vertex_mean", "vertex_median", "precise_mean", "precise_median")}}
+
+
 def seam_part(data_dir: str | None, images_dir: str | None, cache_dir=None, log=print) -> dict:
     """Naive vs seam-aware UV transfer: a generated tube pair and (with data) a FAUST pair."""
     out = {}
@@ -386,6 +434,8 @@ def run_outputs_bench(data_dir: str | None, n_pairs: int = 5, docs: str | None =
     if data_dir:
         log("reconstruction on FAUST pairs ...")
         result["reconstruction"] = reconstruction_part(data_dir, n_pairs, cache_dir, log)
+        log("precise vs vertex map on resampled copies ...")
+        result["precise"] = precise_part(data_dir, n_pairs, cache_dir, log)
     log("seams ...")
     result["seams"] = seam_part(data_dir, os.path.join(docs, "images") if docs else None, cache_dir, log)
     log("timings ...")
@@ -413,6 +463,13 @@ def _record(docs: str, res: dict) -> None:
             append_row(md, RECON_TABLE, [rec["dataset"], map_name, guide, v["pairs"], f"{v['error_x100']:.2f}",
                                          f"{v['flipped_mean']:.1f}", f"{v['degenerate_mean']:.1f}",
                                          f"{v['flipped_mean'] + v['degenerate_mean']:.1f}", *common])
+    prec = res.get("precise")
+    if prec:
+        append_row(md, PRECISE_TABLE, [prec["dataset"], "the source resampled (subdivided, decimated)",
+                                       len(prec["per_shape"]), f"{100 * prec['edge']:.2f}",
+                                       f"{100 * prec['vertex_mean']:.3f} / {100 * prec['vertex_median']:.3f}",
+                                       f"{100 * prec['precise_mean']:.3f} / {100 * prec['precise_median']:.3f}",
+                                       *common])
     for name, s in res["seams"].items():
         layout = f"cylindrical, 4 sectors ({s['source islands']} islands)"
         for mode in ("naive", "seam-aware"):
