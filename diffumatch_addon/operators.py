@@ -17,7 +17,7 @@ import bpy
 from . import exchange, runner
 from .exchange import InputError
 
-MODES = [("fast", "Fast", "Axiomatic zero-shot matching: no learned weights, seconds per pair"),
+MODES = [("fast", "Fast", "Axiomatic zero-shot matching (resolvent mask): no learned weights, seconds per pair"),
          ("full", "Full", "Full DiffuMatch with the learned spectral prior (slower, more robust)")]
 DEVICE_ITEMS = [("DEFAULT", "Default", "The device set in the add-on preferences"),
                 ("cpu", "CPU", ""), ("cuda", "CUDA", ""), ("mps", "Apple GPU", "")]

@@ -106,6 +106,15 @@ def test_service_reports_bad_input_and_unknown_mode(tmp_path):
     assert not (tmp_path / "result.npz").exists()
 
 
+def test_addon_modes_resolve_to_pipeline_methods():
+    from diffumatch.service import resolve_method
+
+    # Fast is the resolvent pipeline (the most accurate quick method measured), Full is DiffuMatch
+    assert resolve_method("fast") == "ini-zoomout-resolvent"
+    assert resolve_method("full") == "full"
+    assert resolve_method("ini-zoomout-diffmask") == "ini-zoomout-diffmask"
+
+
 def test_service_rejects_other_job_formats(tmp_path):
     job, _, _ = write_job(str(tmp_path), format=99)
     r, lines = run_service(job)

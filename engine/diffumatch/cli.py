@@ -224,7 +224,8 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("source")
     m.add_argument("target")
     m.add_argument("-o", "--output", required=True, help="output .npz (p2p: target -> source, fmap)")
-    m.add_argument("--mode", default="fast", choices=modes)
+    m.add_argument("--mode", default="resolvent", choices=modes,
+                   help="default resolvent: the most accurate quick mode measured (docs/BENCHMARKS.md)")
     common(m, align_default="auto")
     m.set_defaults(func=cmd_match)
 

@@ -49,9 +49,11 @@ EXIT_CODES = {"internal": 1, "bad_input": 2, "missing_dependency": 3, "cancelled
 
 #: Add-on mode -> candidate pipeline methods, first available wins. New pipelines plug
 #: in by adding their name to pipeline.METHODS / MODE_ALIASES (then a mode of that name
-#: works directly) or by listing it here.
+#: works directly) or by listing it here. The add-on's Fast is the resolvent-mask
+#: pipeline: the most accurate quick method on all three benchmark sets (docs/BENCHMARKS.md:
+#: FAUST_r 3.17 / TOSCA_r 9.32 on all pairs; the learned-mask ``fast`` alias is behind it).
 SERVICE_MODES = {
-    "fast": ("fast", "ini-zoomout-resolvent"),
+    "fast": ("ini-zoomout-resolvent",),
     "full": ("full",),
 }
 
