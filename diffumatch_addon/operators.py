@@ -23,6 +23,18 @@ DEVICE_ITEMS = [("DEFAULT", "Default", "The device set in the add-on preferences
                 ("cpu", "CPU", ""), ("cuda", "CUDA", ""), ("mps", "Apple GPU", "")]
 
 
+def orientation_notes(final: dict) -> list:
+    """Short notes on what the engine's alignment and mirror check did (its 'done' message)."""
+    notes = []
+    if final.get("rotation_deg", 0.0) >= 1.0:
+        notes.append(f"source turned {final['rotation_deg']:.0f} deg to match")
+    if final.get("mirror_fixed"):
+        notes.append("a mirrored (left/right swapped) map was corrected")
+    elif (final.get("orientation") or 0.0) < 0:
+        notes.append("the map may be mirrored (left/right swapped)")
+    return notes
+
+
 class State:
     """What the panel shows about the running / last match (module-level, not saved)."""
 
@@ -315,9 +327,10 @@ class DIFFUMATCH_OT_match_selected(bpy.types.Operator):
             State.running, State.fraction, State.stage = False, 1.0, "Done"
             State.created = created
             secs = eng.final.get("seconds", 0)
-            State.message = f"{job.names[0]} -> {job.names[1]}: {eng.final.get('method', '')}, {secs:.1f} s"
+            notes = "".join(f", {n}" for n in orientation_notes(eng.final))
+            State.message = f"{job.names[0]} -> {job.names[1]}: {eng.final.get('method', '')}, {secs:.1f} s{notes}"
             State.message_icon = "CHECKMARK"
-            self.report({"INFO"}, f"DiffuMatch: created {', '.join(created)} ({secs:.1f} s)")
+            self.report({"INFO"}, f"DiffuMatch: created {', '.join(created)} ({secs:.1f} s{notes})")
             _tag_redraw()
             return {"FINISHED"}
         finally:

@@ -42,6 +42,27 @@ def test_mirrored_copy_is_detected_as_mirrored(small_creature):
     assert orientation_score(src, mir, ident) < -0.9  # vertex i <-> mirrored vertex i reverses orientation
 
 
+def test_mirrored_map_of_a_symmetric_shape_is_restored():
+    from scipy.spatial import cKDTree
+
+    from diffumatch.align import MIRROR_THRESHOLD, symmetry_map, unmirror
+    from diffumatch.demo import bend, creature_radius, icosphere
+    from diffumatch.pipeline import MatchSettings
+
+    d, f = icosphere(3)  # its vertex set is symmetric under x -> -x
+    flip = np.array([-1.0, 1.0, 1.0])
+    v = d * (creature_radius(d) + creature_radius(d * flip))[:, None]  # a left/right symmetric creature
+    mirror = cKDTree(v).query(v * flip)[1]
+    S, T = prepare_shape(v, f), prepare_shape(bend(v), f)
+    settings = MatchSettings()
+    assert orientation_score(S, T, mirror) < MIRROR_THRESHOLD
+    sigma = symmetry_map(S, settings)
+    assert sigma is not None and np.mean(sigma == mirror) > 0.95
+    fmap, p2p = unmirror(S, T, mirror, settings)  # T is S bent: vertex i <-> vertex i is right
+    assert np.mean(p2p == np.arange(len(v))) > 0.95 and orientation_score(S, T, p2p) > 0.9
+    assert fmap.shape == (settings.k_final, settings.k_final)
+
+
 def _elongated(small_creature):
     v, f = small_creature
     return v * np.array([2.0, 1.0, 0.7]), f

@@ -25,7 +25,10 @@ clearly different extent in order (a standing figure's height axis maps to the t
 which leaves 4 or 8 of the 24 for figures and animals (all 24 for a near-isotropic blob).
 
 :func:`orientation_score` tells an orientation-preserving map (> 0) from a mirrored
-one (< 0) by the sign of mapped triangle normals against the source's normals.
+one (< 0) by the sign of mapped triangle normals against the source's normals. A map
+that is clearly mirrored (below :data:`MIRROR_THRESHOLD`) is the right map composed with
+the source's left/right symmetry; :func:`unmirror` composes it with that symmetry
+(:func:`symmetry_map`) once more and keeps the result if it preserves orientation.
 """
 from __future__ import annotations
 
@@ -232,3 +235,62 @@ def orientation_score(source: PreparedShape, target: PreparedShape, p2p: np.ndar
     cos = dots[valid] / norm[valid]
     w = np.linalg.norm(n_img, axis=1)[valid]  # image area weight: collapsed images say nothing
     return float((w * cos).sum() / max(w.sum(), 1e-20))
+
+
+#: Orientation score below which a map counts as the mirror image of the right one. A clean
+#: left/right swap scores near -1; failed matches that are merely noisy score near 0.
+MIRROR_THRESHOLD = -0.5
+
+
+def symmetry_map(shape: PreparedShape, settings) -> np.ndarray | None:
+    """(n,) the shape's intrinsic reflective symmetry as a self point map, or None.
+
+    On a bilaterally symmetric shape, reflecting the XYZ features through the symmetry
+    plane gives vertex i the descriptors of its mirror image, so the ordinary resolvent
+    pipeline matching the shape to itself with reflected source features returns the
+    symmetry. Each principal plane is tried; among the self-maps that clearly reverse
+    orientation, the one closest to an involution wins (None if none reverses it).
+
+    Args:
+        settings: the pipeline's :class:`MatchSettings` (seed, masks, device); the
+            self-maps are refined to at most 60 eigenpairs (they only seed a ZoomOut).
+    """
+    from .pipeline import ini_zoomout
+
+    quick = replace(settings, k_final=min(settings.k_final, 60))
+    axes = _principal_frame(shape)[1]
+    best = None
+    for k in range(3):
+        H = axes @ np.diag(np.where(np.arange(3) == k, -1.0, 1.0)) @ axes.T  # reflection, det -1
+        sigma = ini_zoomout(shape, shape, "resolvent", quick, source_rotation=H).p2p
+        if orientation_score(shape, shape, sigma) >= MIRROR_THRESHOLD:
+            continue
+        involution_error = float(np.linalg.norm(shape.verts[sigma[sigma]] - shape.verts, axis=1).mean())
+        if best is None or involution_error < best[0]:
+            best = (involution_error, sigma)
+    return None if best is None else best[1]
+
+
+def unmirror(source: PreparedShape, target: PreparedShape, p2p: np.ndarray, settings):
+    """An orientation-preserving replacement for a mirrored map, or None.
+
+    Args:
+        p2p: (n_T,) target -> source, mirrored (orientation score below the threshold).
+    Returns:
+        (fmap (k_final, k_final), p2p (n_T,)) of ``symmetry o p2p`` refined by ZoomOut
+        30 -> k_final, if the source has a reflective symmetry and the result preserves
+        orientation; otherwise None (the caller keeps its map).
+    """
+    sigma = symmetry_map(source, settings)
+    if sigma is None:
+        return None
+    dev, k0 = settings.device, settings.k_init
+    ops_s, ops_t = source.torch_ops(dev), target.torch_ops(dev)
+    C0 = fmaps.p2p_to_fmap(torch.as_tensor(sigma[p2p], device=dev), ops_s["evecs"][:, :k0],
+                           ops_t["evecs"][:, :k0], ops_t["mass"])
+    C, new = fmaps.zoomout(C0, ops_s["evecs"], ops_t["evecs"], ops_t["mass"], settings.k_final,
+                           settings.zoomout_step)
+    new = new.cpu().numpy().astype(np.int64)
+    if orientation_score(source, target, new) <= 0:
+        return None
+    return C.cpu().numpy(), new

@@ -94,6 +94,8 @@ def cmd_match(args) -> int:
         print(f"  alignment: source rotated by {np.linalg.norm(rv):.1f} deg about {np.round(rv / max(np.linalg.norm(rv), 1e-9), 3)}")
     verdict = "orientation-preserving" if corr.orientation > 0 else "MIRRORED (orientation-reversing)"
     print(f"  orientation score {corr.orientation:+.2f}: {verdict}")
+    if corr.mirror_fixed:
+        print("  mirror check: the map was mirrored; it was replaced by its composition with the source's symmetry")
     return 0
 
 

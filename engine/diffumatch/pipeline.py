@@ -55,6 +55,7 @@ class MatchSettings:
     zero_shot: "ZeroShotSettings" = field(default_factory=lambda: _zero_shot_defaults())
     align: str = "none"            # "auto": estimate a rigid source rotation first (align.py)
     align_probe_steps: int = 10    # full mode: choose the rotation by short runs of this many steps (0: cheap score)
+    mirror_check: bool = True      # replace a clearly mirrored map by its composition with the source's symmetry
     net: FeatureNetSettings = field(default_factory=FeatureNetSettings)
     seed: int = 0
     device: str = "cpu"
@@ -72,6 +73,8 @@ class Correspondence:
         timings: seconds per stage (full mode: also ``optimise_steps``, the number of steps run).
         rotation: (3, 3) rotation applied to the source's XYZ features (identity unless aligned).
         orientation: orientation score of the map (> 0 preserving, < 0 mirrored; align.py).
+        mirror_fixed: the method's map was mirrored and was replaced by its composition with
+            the source's symmetry (``MatchSettings.mirror_check``, align.unmirror).
         snapshots: full mode only, for analysis: step -> {"raw", "masked"} (k, k) maps of the
             descriptors after that many optimisation steps (ZeroShotSettings.snapshots + last).
     """
@@ -83,6 +86,7 @@ class Correspondence:
     timings: dict = field(default_factory=dict)
     rotation: np.ndarray = field(default_factory=lambda: np.eye(3))
     orientation: float = float("nan")
+    mirror_fixed: bool = False
     snapshots: dict = field(default_factory=dict)
 
 
@@ -276,9 +280,16 @@ def match(source: PreparedShape, target: PreparedShape, method: str = "ini-zoomo
                               prior, rotation)
         if rotation is not None:
             out.rotation, out.timings["align"] = rotation, t_align
-        from .align import orientation_score
+        from .align import MIRROR_THRESHOLD, orientation_score, unmirror
 
         out.orientation = orientation_score(source, target, out.p2p)
+        if settings.mirror_check and out.orientation < MIRROR_THRESHOLD:
+            t1 = time.perf_counter()
+            fixed = unmirror(source, target, out.p2p, settings)
+            if fixed is not None:
+                out.fmap, out.p2p = fixed
+                out.orientation, out.mirror_fixed = orientation_score(source, target, out.p2p), True
+            out.timings["mirror_check"] = time.perf_counter() - t1
     else:
         raise ValueError(f"unknown method '{method}'; choose from {', '.join(METHODS)}")
     out.timings["total"] = time.perf_counter() - t0

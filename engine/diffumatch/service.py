@@ -268,8 +268,15 @@ def run_job(job: dict, progress: Progress) -> dict:
     results.update(compute_outputs(job, lm, src_m, tgt_m, progress))
     progress("Writing results", 0.99)
     atomic_save_npz(job["output"], **results)
+    from .align import rotation_angle_deg
+
+    corr = lm.proxy_corr
     return {"method": lm.method, "source_vertices": int(lm.source_mesh.n_verts),
             "target_vertices": int(lm.target_mesh.n_verts), "proxied": [bool(x) for x in lm.proxied],
+            # what alignment and the mirror check did, for the user's report
+            "rotation_deg": round(rotation_angle_deg(corr.rotation, np.eye(3)), 1),
+            "orientation": round(float(corr.orientation), 3) if np.isfinite(corr.orientation) else None,
+            "mirror_fixed": bool(corr.mirror_fixed),
             "timings": {k: round(float(v), 3) for k, v in lm.timings.items()},
             "outputs": sorted(k for k in results if k != "method")}
 

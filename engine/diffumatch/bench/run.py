@@ -9,6 +9,7 @@ import time
 
 import numpy as np
 
+from ..align import MIRROR_THRESHOLD
 from ..pipeline import MODE_ALIASES, NEEDS_PRIOR, MatchSettings, match, p2p_on_input_meshes
 from ..spectral import prepare_file
 from .datasets import Dataset, make_pairs
@@ -153,7 +154,7 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
             error = float(errs.mean() * 100)
             rec = {"source": src, "target": tgt, "error_x100": error, "seconds": seconds,
                    **(_snapshot_errors(corr, S, T, settings, vts_s, vts_t, geo, error) if snapshot_eval else {}),
-                   "orientation": corr.orientation,
+                   "orientation": corr.orientation, "mirror_fixed": corr.mirror_fixed,
                    **({"align_error_deg": round(alignment_error_deg(corr.rotation, S, T, vts_s, vts_t), 2)}
                       if settings.align == "auto" and not gt_align else {}),
                    "timings": {k: round(v, 4) for k, v in corr.timings.items()},
@@ -174,6 +175,9 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
         "settings": dataclasses.asdict(settings), "rotate_target": rotate_target, "gt_align": gt_align, "pck_thresholds": PCK_THRESHOLDS.round(5).tolist(),
         "pck": pck.round(4).tolist(),
     }
+    # how often the mirror check changed the answer (align.unmirror)
+    summary["mirror_fixed_pairs"] = int(sum(bool(r.get("mirror_fixed")) for r in records))
+    summary["mirrored_pairs"] = int(sum(r.get("orientation", 1.0) < MIRROR_THRESHOLD for r in records))
     snap_keys = sorted({k for r in records for k in r.get("snapshots", {})}, key=lambda k: (int(k.split("-")[0]), k))
     align_errs = [r["align_error_deg"] for r in records if "align_error_deg" in r]
     if align_errs:  # pairs whose chosen rotation is over 30 degrees from the ground-truth fit
