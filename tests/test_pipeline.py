@@ -129,6 +129,13 @@ def test_bench_cli_end_to_end(tmp_path, small_creature):
     summary4 = json.load(open(tmp_path / "out4" / "summary.json"))
     assert summary4["method"] == "ini-zoomout-resolvent-rotated-gtaligned" and summary4["gt_align"]
     assert summary4["mean_error_x100"] < 5
+    # the mirror-check probe records the method's, the mirrored and the checked map's errors
+    cmd5 = cmd[:-2] + ["--mirror-probe", "--limit", "1", "--out", str(tmp_path / "out5")]
+    subprocess.run(cmd5, check=True, timeout=300)
+    rec = json.loads(open(tmp_path / "out5" / "pairs.jsonl").readline())
+    assert {"mirror_detected", "mirror_restored", "error_mirrored_x100", "error_method_x100"} <= set(rec)
+    assert json.load(open(tmp_path / "out5" / "summary.json"))["mirror_probe"]["detected_pairs"] in (0, 1)
+    assert "## Mirror check" in (docs / "BENCHMARKS.md").read_text()
 
 
 def test_match_cli(tmp_path):

@@ -100,20 +100,23 @@ def cmd_match(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    from .bench.report import append_accuracy_row, append_alignment_row, append_snapshot_row, write_json
+    from .bench.report import (append_accuracy_row, append_alignment_row, append_mirror_row, append_snapshot_row,
+                               write_json)
     from .bench.run import run_benchmark
 
     ds_name = os.path.basename(os.path.abspath(args.data).rstrip("/"))
     # a variant of the method (rotated targets, another prior or an ablation) gets its own
     # row label and summary file: METHOD[-rotated][-gtaligned][@TAG], plus -limitN for partial runs
     label = (args.method + ("-rotated" if args.rotate_target is not None else "")
-             + ("-gtaligned" if args.gt_align else "") + (f"@{args.tag}" if args.tag else ""))
+             + ("-gtaligned" if args.gt_align else "") + ("-mirrorprobe" if args.mirror_probe else "")
+             + (f"@{args.tag}" if args.tag else ""))
     suffix = f"-limit{args.limit}" if args.limit else ""
     out = args.out or os.path.join("bench_out", f"{ds_name}__{label}{suffix}")
     summary = run_benchmark(args.data, args.method, out, protocol=args.pairs, limit=args.limit,
                             settings=_settings(args), cache_dir=args.cache, resume=args.resume,
                             show_progress=not args.quiet, rotate_target=args.rotate_target,
-                            snapshot_eval=args.snapshot_eval, gt_align=args.gt_align)
+                            snapshot_eval=args.snapshot_eval, gt_align=args.gt_align,
+                            mirror_probe=args.mirror_probe)
     summary["method"] = label
     summary["command"] = "diffumatch " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     write_json(os.path.join(out, "summary.json"), summary)
@@ -125,6 +128,8 @@ def cmd_bench(args) -> int:
             append_snapshot_row(os.path.join(args.docs, "BENCHMARKS.md"), summary, summary["command"])
         if "align_wrong_pairs" in summary:
             append_alignment_row(os.path.join(args.docs, "BENCHMARKS.md"), summary, summary["command"])
+        if summary.get("mirror_probe") or summary.get("mirror_fixed_pairs"):
+            append_mirror_row(os.path.join(args.docs, "BENCHMARKS.md"), summary, summary["command"])
         write_json(os.path.join(args.docs, "bench", f"{summary['dataset']}__{label}{suffix}.json"), summary)
         print(f"  recorded in {os.path.join(args.docs, 'BENCHMARKS.md')}")
     return 0
@@ -245,6 +250,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="diffumatch: also score the raw/masked maps at ZeroShotSettings.snapshots and k=128")
     b.add_argument("--gt-align", action="store_true",
                    help="diagnostic: rotate each source by the ground-truth rigid fit first (label -gtaligned)")
+    b.add_argument("--mirror-probe", action="store_true",
+                   help="test the mirror check: compose each map with the source's symmetry, then check it "
+                        "(label -mirrorprobe)")
     b.add_argument("--tag", default=None, help="label of a variant (e.g. another prior): method@TAG in reports")
     common(b)
     b.set_defaults(func=cmd_bench)

@@ -124,6 +124,24 @@ def append_alignment_row(md_path: str, summary: dict, command: str) -> None:
         summary["date"], summary["git_rev"], f"`{command}`"])
 
 
+MIRROR_TABLE = ("mirror", "Mirror check: mirrored maps detected and restored (issue 7)",
+                ["dataset", "method", "protocol", "pairs", "method's maps fixed by the check",
+                 "probe: mirrored maps detected / restored", "error x100: method / mirrored / after the check",
+                 "date", "git", "command"])
+
+
+def append_mirror_row(md_path: str, summary: dict, command: str) -> None:
+    """One row of the mirror-check table (``bench --mirror-probe``, or a run the check changed)."""
+    probe = summary.get("mirror_probe")
+    n = summary["n_pairs"]
+    append_row(md_path, MIRROR_TABLE, [
+        summary["dataset"], summary["method"], summary["protocol"], n, summary.get("mirror_fixed_pairs", 0),
+        f"{probe['detected_pairs']} / {probe['restored_pairs']} of {n}" if probe else "-",
+        (f"{probe['mean_error_method_x100']:.2f} / {probe['mean_error_mirrored_x100']:.2f} / "
+         f"{summary['mean_error_x100']:.2f}") if probe else f"- / - / {summary['mean_error_x100']:.2f}",
+        summary["date"], summary["git_rev"], f"`{command}`"])
+
+
 def write_json(path: str, obj) -> None:
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     with open(path, "w") as fh:

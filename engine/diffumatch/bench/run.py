@@ -56,6 +56,24 @@ def alignment_error_deg(rotation: np.ndarray, S, T, vts_s: np.ndarray, vts_t: np
     return rotation_angle_deg(np.asarray(rotation), ground_truth_rotation(S, T, vts_s, vts_t))
 
 
+def _mirror_probe(corr, S, T, settings: MatchSettings) -> tuple[dict, np.ndarray, np.ndarray]:
+    """The method's map made mirrored (composed with the source's symmetry), then checked.
+
+    Returns (flags ``mirror_detected`` / ``mirror_restored``, the mirrored (n_T,) map, the
+    map the check returns for it); without a symmetry both maps are the method's own.
+    """
+    from ..align import MIRROR_THRESHOLD, orientation_score, symmetry_map, unmirror
+
+    sigma = symmetry_map(S, settings)
+    if sigma is None:
+        return {"mirror_detected": False, "mirror_restored": False}, corr.p2p, corr.p2p
+    mirrored = sigma[corr.p2p]
+    detected = orientation_score(S, T, mirrored) < MIRROR_THRESHOLD
+    fixed = unmirror(S, T, mirrored, settings) if detected else None
+    return ({"mirror_detected": bool(detected), "mirror_restored": fixed is not None}, mirrored,
+            mirrored if fixed is None else fixed[1])
+
+
 def _snapshot_errors(corr, S, T, settings: MatchSettings, vts_s, vts_t, geo, final_error: float) -> dict:
     """Errors x100 of the snapshot maps of a full-mode match, each refined by ZoomOut.
 
@@ -85,7 +103,7 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
                   limit: int | None = None, settings: MatchSettings | None = None,
                   cache_dir: str | None = None, resume: bool = False, show_progress: bool = True,
                   rotate_target: int | None = None, snapshot_eval: bool = False,
-                  gt_align: bool = False) -> dict:
+                  gt_align: bool = False, mirror_probe: bool = False) -> dict:
     """Match every pair, write ``out_dir/pairs.jsonl``, ``summary.json`` and ``pck.png``.
 
     ``rotate_target``: a seed; each pair's target is rotated by a uniform random rotation
@@ -99,6 +117,12 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
     ``gt_align`` (a diagnostic, never a method): the source is rotated by the ground-truth
     rigid fit (:func:`ground_truth_rotation`) before matching, as the reference code does for
     non-isometric pairs; it measures what orientation alone costs a method.
+
+    ``mirror_probe`` (a test of the mirror check on real shapes): each pair's map is
+    composed with the source's reflective symmetry, which makes it a mirrored map, and then
+    put through the check (:func:`~diffumatch.align.unmirror`); the record's error is that
+    of the check's output, ``error_method_x100`` the method's own and ``error_mirrored_x100``
+    the mirrored map's.
 
     ``seconds`` per pair is the matching time with both shapes already prepared
     (bases come from the cache after a shape's first use; preparation is timed separately).
@@ -148,15 +172,25 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
             t0 = time.perf_counter()
             corr = match(S, T, method, settings, prior=prior, source_rotation=R_gt)
             seconds = time.perf_counter() - t0
-            p2p = p2p_on_input_meshes(corr, S, T)
             geo = geodesic_table(ds.shapes[src], vts_s, cache_dir)
-            errs = geodesic_errors(p2p, vts_s, vts_t, geo)
+
+            def landmark_errors(p2p_clean):
+                p2p_in = p2p_on_input_meshes(dataclasses.replace(corr, p2p=p2p_clean), S, T)
+                return geodesic_errors(p2p_in, vts_s, vts_t, geo)
+
+            scored, probe = corr.p2p, {}
+            if mirror_probe:  # score the check's answer for a mirrored version of the map
+                probe, mirrored, scored = _mirror_probe(corr, S, T, settings)
+                probe["error_mirrored_x100"] = round(float(landmark_errors(mirrored).mean() * 100), 4)
+                probe["error_method_x100"] = round(float(landmark_errors(corr.p2p).mean() * 100), 4)
+            errs = landmark_errors(scored)
             error = float(errs.mean() * 100)
             rec = {"source": src, "target": tgt, "error_x100": error, "seconds": seconds,
                    **(_snapshot_errors(corr, S, T, settings, vts_s, vts_t, geo, error) if snapshot_eval else {}),
                    "orientation": corr.orientation, "mirror_fixed": corr.mirror_fixed,
                    **({"align_error_deg": round(alignment_error_deg(corr.rotation, S, T, vts_s, vts_t), 2)}
                       if settings.align == "auto" and not gt_align else {}),
+                   **probe,
                    "timings": {k: round(v, 4) for k, v in corr.timings.items()},
                    "pck": pck_curve(errs, PCK_THRESHOLDS).round(4).tolist()}
             out.write(json.dumps(rec) + "\n")
@@ -178,6 +212,12 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
     # how often the mirror check changed the answer (align.unmirror)
     summary["mirror_fixed_pairs"] = int(sum(bool(r.get("mirror_fixed")) for r in records))
     summary["mirrored_pairs"] = int(sum(r.get("orientation", 1.0) < MIRROR_THRESHOLD for r in records))
+    if mirror_probe:
+        summary["mirror_probe"] = {
+            "detected_pairs": int(sum(r["mirror_detected"] for r in records)),
+            "restored_pairs": int(sum(r["mirror_restored"] for r in records)),
+            "mean_error_method_x100": float(np.mean([r["error_method_x100"] for r in records])),
+            "mean_error_mirrored_x100": float(np.mean([r["error_mirrored_x100"] for r in records]))}
     snap_keys = sorted({k for r in records for k in r.get("snapshots", {})}, key=lambda k: (int(k.split("-")[0]), k))
     align_errs = [r["align_error_deg"] for r in records if "align_error_deg" in r]
     if align_errs:  # pairs whose chosen rotation is over 30 degrees from the ground-truth fit
