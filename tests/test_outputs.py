@@ -319,3 +319,13 @@ def test_arap_input_level_returns_the_source_pose_in_source_units(small_creature
     assert out.shape == (len(vt), 3)
     np.testing.assert_allclose(out[:len(vs)], vs, atol=1e-9)
     assert np.isfinite(out[-1]).all()
+
+
+def test_outputs_bench_runs_the_chosen_parts(tmp_path):
+    from diffumatch.bench.outputs_bench import run_outputs_bench
+
+    res = run_outputs_bench(None, docs=str(tmp_path), parts=("seams",), log=lambda *a: None)
+    assert set(res) >= {"seams", "parts"} and "timings" not in res and res["large"] == []
+    md = (tmp_path / "BENCHMARKS.md").read_text()
+    assert "UV transfer across seams" in md and "timings (issue 4)" not in md
+    assert (tmp_path / "bench" / "generated__outputs-seams.json").exists()

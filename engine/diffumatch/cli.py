@@ -190,8 +190,9 @@ def cmd_bench_outputs(args) -> int:
     from .bench.outputs_bench import run_outputs_bench
 
     budgets = [int(b) for b in args.budgets.split(",") if b]
+    parts = [p for p in args.parts.split(",") if p]
     run_outputs_bench(args.data or None, n_pairs=args.pairs, docs=args.docs or None, budgets=budgets,
-                      cache_dir=args.cache)
+                      cache_dir=args.cache, parts=parts)
     return 0
 
 
@@ -305,6 +306,8 @@ def build_parser() -> argparse.ArgumentParser:
     bo.add_argument("--docs", default="docs", help="folder of BENCHMARKS.md, bench/*.json and images/ ('' to skip)")
     bo.add_argument("--budgets", default="10000,5000", help="proxy vertex budgets of the 200k-vertex run")
     bo.add_argument("--cache", default=None, help="cache folder (default $DIFFUMATCH_CACHE or ~/.cache/diffumatch)")
+    bo.add_argument("--parts", default="recon,precise,seams,timings,large",
+                    help="comma-separated parts to run: recon, precise, seams, timings, large")
     bo.set_defaults(func=cmd_bench_outputs)
 
     d = sub.add_parser("demo-meshes", help="write the generated, licence-free demo pair as OFF files")

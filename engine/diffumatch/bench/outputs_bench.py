@@ -424,24 +424,32 @@ def _large_in_subprocess(budget: int) -> dict:
 # ------------------------------------------------------------------------ main
 
 
+OUTPUT_PARTS = ("recon", "precise", "seams", "timings", "large")
+
+
 def run_outputs_bench(data_dir: str | None, n_pairs: int = 5, docs: str | None = "docs",
-                      budgets=(10000, 5000), cache_dir: str | None = None, log=print) -> dict:
+                      budgets=(10000, 5000), cache_dir: str | None = None, log=print,
+                      parts=OUTPUT_PARTS) -> dict:
+    """Run the chosen ``parts`` (see :data:`OUTPUT_PARTS`; recon and precise need ``data_dir``)."""
     command = "diffumatch " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     machine, date = machine_description(), today()
     rev = git_revision(os.path.dirname(os.path.abspath(__file__)))
     result = {"machine": machine, "date": date, "git_rev": rev, "command": command,
-              "note": "timings measured on a 2-core machine while another benchmark ran"}
-    if data_dir:
+              "parts": list(parts)}
+    if data_dir and "recon" in parts:
         log("reconstruction on FAUST pairs ...")
         result["reconstruction"] = reconstruction_part(data_dir, n_pairs, cache_dir, log)
+    if data_dir and "precise" in parts:
         log("precise vs vertex map on resampled copies ...")
         result["precise"] = precise_part(data_dir, n_pairs, cache_dir, log)
-    log("seams ...")
-    result["seams"] = seam_part(data_dir, os.path.join(docs, "images") if docs else None, cache_dir, log)
-    log("timings ...")
-    result["timings"] = timing_part(log=log)
+    if "seams" in parts:
+        log("seams ...")
+        result["seams"] = seam_part(data_dir, os.path.join(docs, "images") if docs else None, cache_dir, log)
+    if "timings" in parts:
+        log("timings ...")
+        result["timings"] = timing_part(log=log)
     result["large"] = []
-    for b in budgets:
+    for b in (budgets if "large" in parts else ()):
         log(f"200k target through proxy + lift (budget {b}) ...")
         r = _large_in_subprocess(b)
         log(f"  {r['seconds']:.1f} s, peak RSS {r['peak_rss_mb']:.0f} MB, stages " +
@@ -470,16 +478,17 @@ def _record(docs: str, res: dict) -> None:
                                        f"{100 * prec['vertex_mean']:.3f} / {100 * prec['vertex_median']:.3f}",
                                        f"{100 * prec['precise_mean']:.3f} / {100 * prec['precise_median']:.3f}",
                                        *common])
-    for name, s in res["seams"].items():
+    for name, s in res.get("seams", {}).items():
         layout = f"cylindrical, 4 sectors ({s['source islands']} islands)"
         for mode in ("naive", "seam-aware"):
             append_row(md, SEAM_TABLE, [name, layout, mode, f"{s[f'{mode} stretched %']:.2f}", s["target faces"],
                                         *common])
-    t = res["timings"]
+    t = res.get("timings")
     rss = f"{peak_rss_mb():.0f}"
-    append_row(md, TIMING_TABLE, ["ARAP reconstruction, 20 iterations (incl. factorisation)",
-                                  f"{t['n_target']} verts", f"{statistics.median(t['arap_seconds']):.3f}", "2",
-                                  rss, *common])
+    if t:
+        append_row(md, TIMING_TABLE, ["ARAP reconstruction, 20 iterations (incl. factorisation)",
+                                      f"{t['n_target']} verts", f"{statistics.median(t['arap_seconds']):.3f}", "2",
+                                      rss, *common])
     if rec:
         append_row(md, TIMING_TABLE, ["ARAP, 20 iterations, factorisation reused (FAUST_r targets)",
                                       f"{rec['n_target_verts']} verts",
@@ -487,7 +496,7 @@ def _record(docs: str, res: dict) -> None:
         append_row(md, TIMING_TABLE, ["precise map from the 150x150 fmap (FAUST_r)",
                                       f"{rec['n_target_verts']} verts",
                                       f"{statistics.median(rec['precise_seconds']):.3f}", "-", rss, *common])
-    for k, v in t["transfer_seconds"].items():
+    for k, v in (t["transfer_seconds"] if t else {}).items():
         append_row(md, TIMING_TABLE, [f"transfer: {k}", f"{t['n_source']} -> {t['n_target']} verts",
                                       f"{statistics.median(v):.3f}", "0.2", rss, *common])
     for r in res["large"]:
@@ -495,4 +504,5 @@ def _record(docs: str, res: dict) -> None:
         append_row(md, TIMING_TABLE, [f"proxy + lift, budget {r['budget']} ({stages}; cold caches)",
                                       f"{r['n_source']} -> {r['n_target']} verts", f"{r['seconds']:.1f}", "30",
                                       f"{r['peak_rss_mb']:.0f}", *common])
-    write_json(os.path.join(docs, "bench", f"{ds_name}__outputs.json"), res)
+    suffix = "" if set(res["parts"]) == set(OUTPUT_PARTS) else "-" + "-".join(res["parts"])
+    write_json(os.path.join(docs, "bench", f"{ds_name}__outputs{suffix}.json"), res)
