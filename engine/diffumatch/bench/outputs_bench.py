@@ -463,15 +463,14 @@ def run_outputs_bench(data_dir: str | None, n_pairs: int = 5, docs: str | None =
 def _record(docs: str, res: dict) -> None:
     md = os.path.join(docs, "BENCHMARKS.md")
     common = [res["date"], res["git_rev"], res["machine"], f"`{res['command']}`"]
-    rec = res.get("reconstruction")
-    ds_name = rec["dataset"] if rec else "generated"
+    rec, prec = res.get("reconstruction"), res.get("precise")
+    ds_name = (rec or prec or {}).get("dataset", "generated")
     if rec:
         for key, v in rec["summary"].items():
             map_name, guide = key.split(" | ")
             append_row(md, RECON_TABLE, [rec["dataset"], map_name, guide, v["pairs"], f"{v['error_x100']:.2f}",
                                          f"{v['flipped_mean']:.1f}", f"{v['degenerate_mean']:.1f}",
                                          f"{v['flipped_mean'] + v['degenerate_mean']:.1f}", *common])
-    prec = res.get("precise")
     if prec:
         append_row(md, PRECISE_TABLE, [prec["dataset"], "the source resampled (subdivided, decimated)",
                                        len(prec["per_shape"]), f"{100 * prec['edge']:.2f}",
