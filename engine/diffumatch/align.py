@@ -238,8 +238,9 @@ def orientation_score(source: PreparedShape, target: PreparedShape, p2p: np.ndar
 
 
 #: Orientation score below which a map counts as the mirror image of the right one. A clean
-#: left/right swap scores near -1; failed matches that are merely noisy score near 0.
-MIRROR_THRESHOLD = -0.5
+#: left/right swap scores -0.5 to -1 (a cat's -0.49, a person's -0.74); failed matches that
+#: are merely noisy score near 0 (none of about 1800 benchmark maps went below -0.2).
+MIRROR_THRESHOLD = -0.3
 
 
 def symmetry_map(shape: PreparedShape, settings) -> np.ndarray | None:
