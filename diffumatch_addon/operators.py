@@ -27,11 +27,11 @@ def orientation_notes(final: dict) -> list:
     """Short notes on what the engine's alignment and mirror check did (its 'done' message)."""
     notes = []
     if final.get("rotation_deg", 0.0) >= 1.0:
-        notes.append(f"source turned {final['rotation_deg']:.0f} deg to match")
+        notes.append(f"source turned {final['rotation_deg']:.0f} deg")
     if final.get("mirror_fixed"):
-        notes.append("a mirrored (left/right swapped) map was corrected")
+        notes.append("mirrored map corrected")
     elif (final.get("orientation") or 0.0) < 0:
-        notes.append("the map may be mirrored (left/right swapped)")
+        notes.append("map may be mirrored")
     return notes
 
 
@@ -328,9 +328,10 @@ class DIFFUMATCH_OT_match_selected(bpy.types.Operator):
             State.created = created
             secs = eng.final.get("seconds", 0)
             notes = "".join(f", {n}" for n in orientation_notes(eng.final))
-            State.message = f"{job.names[0]} -> {job.names[1]}: {eng.final.get('method', '')}, {secs:.1f} s{notes}"
+            State.message = f"{job.names[0]} -> {job.names[1]}: {secs:.1f} s{notes}"
             State.message_icon = "CHECKMARK"
-            self.report({"INFO"}, f"DiffuMatch: created {', '.join(created)} ({secs:.1f} s{notes})")
+            self.report({"INFO"}, f"DiffuMatch: created {', '.join(created)} "
+                                  f"({eng.final.get('method', '')}, {secs:.1f} s{notes})")
             _tag_redraw()
             return {"FINISHED"}
         finally:
