@@ -62,7 +62,7 @@ def _mirror_probe(corr, S, T, settings: MatchSettings) -> tuple[dict, np.ndarray
     Returns (flags ``mirror_detected`` / ``mirror_restored``, the mirrored (n_T,) map, the
     map the check returns for it); without a symmetry both maps are the method's own.
     """
-    from ..align import MIRROR_THRESHOLD, orientation_score, symmetry_map, unmirror
+    from ..align import orientation_score, symmetry_map, unmirror
 
     sigma = symmetry_map(S, settings)
     if sigma is None:
