@@ -30,7 +30,7 @@ def orientation_notes(final: dict) -> list:
         notes.append(f"source turned {final['rotation_deg']:.0f} deg")
     if final.get("mirror_fixed"):
         notes.append("mirrored map corrected")
-    elif (final.get("orientation") or 0.0) < 0:
+    elif final.get("mirrored"):
         notes.append("map may be mirrored")
     return notes
 

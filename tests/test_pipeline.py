@@ -110,9 +110,11 @@ def test_bench_cli_end_to_end(tmp_path, small_creature):
     assert (docs / "bench" / "TOY__ini-zoomout-resolvent.json").exists()
     # a pair file protocol and a limit
     (tmp_path / "pairs.txt").write_text("toy2 toy0\n")
-    cmd2 = cmd[:-2] + ["--pairs", str(tmp_path / "pairs.txt"), "--out", str(tmp_path / "out2"), "--docs", ""]
+    cmd2 = cmd[:-2] + ["--pairs", str(tmp_path / "pairs.txt"), "--out", str(tmp_path / "out2"), "--docs", "",
+                       "--no-mirror-check"]
     subprocess.run(cmd2, check=True, timeout=300)
-    assert json.load(open(tmp_path / "out2" / "summary.json"))["n_pairs"] == 1
+    summary2 = json.load(open(tmp_path / "out2" / "summary.json"))
+    assert summary2["n_pairs"] == 1 and summary2["settings"]["mirror_check"] is False
     # rotated targets + alignment: each pair records the chosen rotation's angle to the truth
     cmd3 = cmd[:-2] + ["--rotate-target", "0", "--align", "auto", "--limit", "1", "--out", str(tmp_path / "out3")]
     subprocess.run(cmd3, check=True, timeout=300)
@@ -135,7 +137,9 @@ def test_bench_cli_end_to_end(tmp_path, small_creature):
     rec = json.loads(open(tmp_path / "out5" / "pairs.jsonl").readline())
     assert {"mirror_detected", "mirror_restored", "error_mirrored_x100", "error_method_x100"} <= set(rec)
     assert json.load(open(tmp_path / "out5" / "summary.json"))["mirror_probe"]["detected_pairs"] in (0, 1)
-    assert "## Mirror check" in (docs / "BENCHMARKS.md").read_text()
+    md = (docs / "BENCHMARKS.md").read_text()
+    # the probe's row goes to the mirror table only, not to the accuracy table before it
+    assert "## Mirror check" in md and "mirrorprobe" not in md.split("## Mirror check")[0]
 
 
 def test_match_cli(tmp_path):

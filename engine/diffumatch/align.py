@@ -243,46 +243,53 @@ def orientation_score(source: PreparedShape, target: PreparedShape, p2p: np.ndar
 MIRROR_THRESHOLD = -0.3
 
 
-def symmetry_map(shape: PreparedShape, settings) -> np.ndarray | None:
+def symmetry_map(shape: PreparedShape, settings, should_cancel=None) -> np.ndarray | None:
     """(n,) the shape's intrinsic reflective symmetry as a self point map, or None.
 
     On a bilaterally symmetric shape, reflecting the XYZ features through the symmetry
-    plane gives vertex i the descriptors of its mirror image, so the ordinary resolvent
-    pipeline matching the shape to itself with reflected source features returns the
-    symmetry. Each principal plane is tried; among the self-maps that clearly reverse
-    orientation, the one closest to an involution wins (None if none reverses it).
+    plane gives vertex i approximately the descriptors of its mirror image (the random
+    network is not exactly reflection-equivariant), so the ordinary resolvent pipeline
+    matching the shape to itself with reflected source features returns the symmetry.
+    Each principal plane is tried; among the self-maps that clearly reverse orientation
+    and are involutions to within two mean edge lengths, the closest one wins (None if
+    there is none: the shape has no reflective symmetry the check can use).
 
     Args:
         settings: the pipeline's :class:`MatchSettings` (seed, masks, device); the
             self-maps are refined to at most 60 eigenpairs (they only seed a ZoomOut).
+        should_cancel: polled by the self-matches (raises ``Cancelled``).
     """
     from .pipeline import ini_zoomout
 
     quick = replace(settings, k_final=min(settings.k_final, 60))
     axes = _principal_frame(shape)[1]
+    f = shape.faces
+    max_error = 2.0 * float(np.linalg.norm(shape.verts[f] - shape.verts[f[:, [1, 2, 0]]], axis=2).mean())
     best = None
     for k in range(3):
         H = axes @ np.diag(np.where(np.arange(3) == k, -1.0, 1.0)) @ axes.T  # reflection, det -1
-        sigma = ini_zoomout(shape, shape, "resolvent", quick, source_rotation=H).p2p
+        sigma = ini_zoomout(shape, shape, "resolvent", quick, should_cancel=should_cancel, source_rotation=H).p2p
         if orientation_score(shape, shape, sigma) >= MIRROR_THRESHOLD:
             continue
         involution_error = float(np.linalg.norm(shape.verts[sigma[sigma]] - shape.verts, axis=1).mean())
-        if best is None or involution_error < best[0]:
+        if involution_error <= max_error and (best is None or involution_error < best[0]):
             best = (involution_error, sigma)
     return None if best is None else best[1]
 
 
-def unmirror(source: PreparedShape, target: PreparedShape, p2p: np.ndarray, settings):
+def unmirror(source: PreparedShape, target: PreparedShape, p2p: np.ndarray, settings, should_cancel=None):
     """An orientation-preserving replacement for a mirrored map, or None.
 
     Args:
         p2p: (n_T,) target -> source, mirrored (orientation score below the threshold).
+        should_cancel: polled by the symmetry's self-matches.
     Returns:
         (fmap (k_final, k_final), p2p (n_T,)) of ``symmetry o p2p`` refined by ZoomOut
-        30 -> k_final, if the source has a reflective symmetry and the result preserves
-        orientation; otherwise None (the caller keeps its map).
+        30 -> k_final, if the source has a reflective symmetry and the result clearly
+        preserves orientation (score above ``-MIRROR_THRESHOLD``); otherwise None (the
+        caller keeps its map).
     """
-    sigma = symmetry_map(source, settings)
+    sigma = symmetry_map(source, settings, should_cancel)
     if sigma is None:
         return None
     dev, k0 = settings.device, settings.k_init
@@ -292,6 +299,6 @@ def unmirror(source: PreparedShape, target: PreparedShape, p2p: np.ndarray, sett
     C, new = fmaps.zoomout(C0, ops_s["evecs"], ops_t["evecs"], ops_t["mass"], settings.k_final,
                            settings.zoomout_step)
     new = new.cpu().numpy().astype(np.int64)
-    if orientation_score(source, target, new) <= 0:
+    if orientation_score(source, target, new) <= -MIRROR_THRESHOLD:
         return None
     return C.cpu().numpy(), new

@@ -22,6 +22,7 @@ def _settings(args):
     if getattr(args, "prior", None):
         s.prior_path = args.prior
     s.align = args.align
+    s.mirror_check = not getattr(args, "no_mirror_check", False)
     if getattr(args, "mask_estimator", None):
         s.mask_estimator = args.mask_estimator
     for item in getattr(args, "zs", None) or []:
@@ -106,7 +107,7 @@ def cmd_bench(args) -> int:
 
     ds_name = os.path.basename(os.path.abspath(args.data).rstrip("/"))
     # a variant of the method (rotated targets, another prior or an ablation) gets its own
-    # row label and summary file: METHOD[-rotated][-gtaligned][@TAG], plus -limitN for partial runs
+    # row label and summary file: METHOD[-rotated][-gtaligned][-mirrorprobe][@TAG], plus -limitN
     label = (args.method + ("-rotated" if args.rotate_target is not None else "")
              + ("-gtaligned" if args.gt_align else "") + ("-mirrorprobe" if args.mirror_probe else "")
              + (f"@{args.tag}" if args.tag else ""))
@@ -123,7 +124,8 @@ def cmd_bench(args) -> int:
     print(f"{summary['dataset']} {label} ({summary['protocol']}, {summary['n_pairs']} pairs): "
           f"mean error x100 = {summary['mean_error_x100']:.2f}, median {summary['median_seconds_per_pair']:.2f} s/pair")
     if args.docs:
-        append_accuracy_row(os.path.join(args.docs, "BENCHMARKS.md"), summary, summary["command"])
+        if not args.mirror_probe:  # a probe's error is that of deliberately mirrored maps: mirror table only
+            append_accuracy_row(os.path.join(args.docs, "BENCHMARKS.md"), summary, summary["command"])
         if summary.get("snapshot_mean_error_x100"):
             append_snapshot_row(os.path.join(args.docs, "BENCHMARKS.md"), summary, summary["command"])
         if "align_wrong_pairs" in summary:
@@ -190,7 +192,14 @@ def cmd_bench_outputs(args) -> int:
     from .bench.outputs_bench import run_outputs_bench
 
     budgets = [int(b) for b in args.budgets.split(",") if b]
+    from .bench.outputs_bench import OUTPUT_PARTS
+
     parts = [p for p in args.parts.split(",") if p]
+    unknown = sorted(set(parts) - set(OUTPUT_PARTS))
+    if unknown:
+        raise SystemExit(f"unknown --parts {', '.join(unknown)}; choose from {', '.join(OUTPUT_PARTS)}")
+    if not args.data and {"recon", "precise"} & set(parts):
+        print("note: recon and precise need --data (FAUST_r); skipped")
     run_outputs_bench(args.data or None, n_pairs=args.pairs, docs=args.docs or None, budgets=budgets,
                       cache_dir=args.cache, parts=parts)
     return 0
@@ -226,6 +235,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="full-mode (zero-shot) setting, e.g. iterations=100, losses=proper, net.width=64")
         sp.add_argument("--align", default=align_default, choices=["auto", "none"],
                         help=f"rigid pre-alignment of the source (default {align_default})")
+        sp.add_argument("--no-mirror-check", action="store_true",
+                        help="keep a mirrored (orientation-reversing) map as the method returns it")
 
     modes = sorted(set(METHODS) | set(MODE_ALIASES))
     m = sub.add_parser("match", help="match two mesh files")

@@ -285,7 +285,7 @@ def match(source: PreparedShape, target: PreparedShape, method: str = "ini-zoomo
         out.orientation = orientation_score(source, target, out.p2p)
         if settings.mirror_check and out.orientation < MIRROR_THRESHOLD:
             t1 = time.perf_counter()
-            fixed = unmirror(source, target, out.p2p, settings)
+            fixed = unmirror(source, target, out.p2p, settings, should_cancel)
             if fixed is not None:
                 out.fmap, out.p2p = fixed
                 out.orientation, out.mirror_fixed = orientation_score(source, target, out.p2p), True

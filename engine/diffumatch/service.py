@@ -15,6 +15,7 @@ Job file (JSON; paths relative to the job file's folder)::
      "seed": 0, "device": "cpu", "cache_dir": "",
      "iterations": 50,                    # full mode: zero-shot optimisation steps (optional)
      "align": "auto" | "none",            # rigid pre-alignment of the source (optional, default none)
+     "mirror_check": true,                # replace a mirrored map (optional, default true)
      "transfer": {"uv": true, "color": "POINT" | "CORNER" | null, "vertex_groups": ["Arm", ...]},
      "arap": {"enabled": true, "iterations": 20}}
 
@@ -246,6 +247,7 @@ def run_job(job: dict, progress: Progress) -> dict:
     if job.get("iterations"):
         settings.zero_shot.iterations = int(job["iterations"])
     settings.align = str(job.get("align") or "none")
+    settings.mirror_check = bool(job.get("mirror_check", True))
     if settings.align not in ("auto", "none"):
         raise ServiceError(f"align must be 'auto' or 'none', not '{settings.align}'", "bad_input")
 
@@ -268,7 +270,7 @@ def run_job(job: dict, progress: Progress) -> dict:
     results.update(compute_outputs(job, lm, src_m, tgt_m, progress))
     progress("Writing results", 0.99)
     atomic_save_npz(job["output"], **results)
-    from .align import rotation_angle_deg
+    from .align import MIRROR_THRESHOLD, rotation_angle_deg
 
     corr = lm.proxy_corr
     return {"method": lm.method, "source_vertices": int(lm.source_mesh.n_verts),
@@ -277,6 +279,7 @@ def run_job(job: dict, progress: Progress) -> dict:
             "rotation_deg": round(rotation_angle_deg(corr.rotation, np.eye(3)), 1),
             "orientation": round(float(corr.orientation), 3) if np.isfinite(corr.orientation) else None,
             "mirror_fixed": bool(corr.mirror_fixed),
+            "mirrored": bool(np.isfinite(corr.orientation) and corr.orientation < MIRROR_THRESHOLD),
             "timings": {k: round(float(v), 3) for k, v in lm.timings.items()},
             "outputs": sorted(k for k in results if k != "method")}
 

@@ -214,10 +214,10 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
     summary["mirrored_pairs"] = int(sum(r.get("orientation", 1.0) < MIRROR_THRESHOLD for r in records))
     if mirror_probe:
         summary["mirror_probe"] = {
-            "detected_pairs": int(sum(r["mirror_detected"] for r in records)),
-            "restored_pairs": int(sum(r["mirror_restored"] for r in records)),
-            "mean_error_method_x100": float(np.mean([r["error_method_x100"] for r in records])),
-            "mean_error_mirrored_x100": float(np.mean([r["error_mirrored_x100"] for r in records]))}
+            "detected_pairs": int(sum(bool(r.get("mirror_detected")) for r in records)),
+            "restored_pairs": int(sum(bool(r.get("mirror_restored")) for r in records)),
+            "mean_error_method_x100": float(np.mean([r.get("error_method_x100", np.nan) for r in records])),
+            "mean_error_mirrored_x100": float(np.mean([r.get("error_mirrored_x100", np.nan) for r in records]))}
     snap_keys = sorted({k for r in records for k in r.get("snapshots", {})}, key=lambda k: (int(k.split("-")[0]), k))
     align_errs = [r["align_error_deg"] for r in records if "align_error_deg" in r]
     if align_errs:  # pairs whose chosen rotation is over 30 degrees from the ground-truth fit
