@@ -58,8 +58,9 @@ def test_mirrored_map_of_a_symmetric_shape_is_restored():
     assert orientation_score(S, T, mirror) < MIRROR_THRESHOLD
     sigma = symmetry_map(S, settings)
     assert sigma is not None and np.mean(sigma == mirror) > 0.95
-    fmap, p2p = unmirror(S, T, mirror, settings)  # T is S bent: vertex i <-> vertex i is right
+    fmap, p2p, score = unmirror(S, T, mirror, settings)  # T is S bent: vertex i <-> vertex i is right
     assert np.mean(p2p == np.arange(len(v))) > 0.95 and orientation_score(S, T, p2p) > 0.9
+    assert score == orientation_score(S, T, p2p)
     assert fmap.shape == (settings.k_final, settings.k_final)
 
 

@@ -5,10 +5,10 @@ from conftest import data_dir
 from diffumatch import prepare_shape
 from diffumatch.bench.outputs_bench import cylindrical_uv_layout, tube
 from diffumatch.demo import bend, creature_radius, icosphere, uv_sphere
-from diffumatch.mesh import clean_mesh
+from diffumatch.mesh import clean_mesh, mean_edge_length, midpoint_subdivision
 from diffumatch.outputs.arap import arap_reconstruct, flipped_faces
 from diffumatch.outputs.precise import from_vertex_map, precise_map, project_to_surface
-from diffumatch.outputs.proxy import match_large, mean_edge_length
+from diffumatch.outputs.proxy import match_large
 from diffumatch.outputs.transfer import (InputMesh, PolygonLayout, clean_triangle_loops, seam_stretch_fraction,
                                          transfer_corner_values, transfer_corner_values_input, transfer_uvs,
                                          transfer_uvs_input, transfer_vertex_groups, transfer_vertex_values,
@@ -73,7 +73,6 @@ def test_precise_map_on_a_match_lands_near_the_vertex_map():
 
 def test_precise_map_lands_closer_than_the_vertex_map_on_a_resampled_copy(small_creature):
     from diffumatch import match
-    from diffumatch.bench.outputs_bench import midpoint_subdivision
     from diffumatch.outputs.proxy import decimate
 
     S = prepare_shape(*small_creature)

@@ -40,6 +40,7 @@ import torch
 
 from . import fmaps
 from .diffusionnet import FeatureNetSettings, xyz_features
+from .mesh import mean_edge_length
 from .spectral import PreparedShape, vertex_normals
 
 
@@ -263,8 +264,7 @@ def symmetry_map(shape: PreparedShape, settings, should_cancel=None) -> np.ndarr
 
     quick = replace(settings, k_final=min(settings.k_final, 60))
     axes = _principal_frame(shape)[1]
-    f = shape.faces
-    max_error = 2.0 * float(np.linalg.norm(shape.verts[f] - shape.verts[f[:, [1, 2, 0]]], axis=2).mean())
+    max_error = 2.0 * mean_edge_length(shape.verts, shape.faces)
     best = None
     for k in range(3):
         H = axes @ np.diag(np.where(np.arange(3) == k, -1.0, 1.0)) @ axes.T  # reflection, det -1
@@ -277,19 +277,22 @@ def symmetry_map(shape: PreparedShape, settings, should_cancel=None) -> np.ndarr
     return None if best is None else best[1]
 
 
-def unmirror(source: PreparedShape, target: PreparedShape, p2p: np.ndarray, settings, should_cancel=None):
+def unmirror(source: PreparedShape, target: PreparedShape, p2p: np.ndarray, settings, should_cancel=None,
+             sigma: np.ndarray | None = None):
     """An orientation-preserving replacement for a mirrored map, or None.
 
     Args:
         p2p: (n_T,) target -> source, mirrored (orientation score below the threshold).
         should_cancel: polled by the symmetry's self-matches.
+        sigma: the source's :func:`symmetry_map` if the caller has it (else computed here).
     Returns:
-        (fmap (k_final, k_final), p2p (n_T,)) of ``symmetry o p2p`` refined by ZoomOut
-        30 -> k_final, if the source has a reflective symmetry and the result clearly
-        preserves orientation (score above ``-MIRROR_THRESHOLD``); otherwise None (the
-        caller keeps its map).
+        (fmap (k_final, k_final), p2p (n_T,), its orientation score) of ``symmetry o p2p``
+        refined by ZoomOut 30 -> k_final, if the source has a reflective symmetry and the
+        result clearly preserves orientation (score above ``-MIRROR_THRESHOLD``); otherwise
+        None (the caller keeps its map).
     """
-    sigma = symmetry_map(source, settings, should_cancel)
+    if sigma is None:
+        sigma = symmetry_map(source, settings, should_cancel)
     if sigma is None:
         return None
     dev, k0 = settings.device, settings.k_init
@@ -299,6 +302,7 @@ def unmirror(source: PreparedShape, target: PreparedShape, p2p: np.ndarray, sett
     C, new = fmaps.zoomout(C0, ops_s["evecs"], ops_t["evecs"], ops_t["mass"], settings.k_final,
                            settings.zoomout_step)
     new = new.cpu().numpy().astype(np.int64)
-    if orientation_score(source, target, new) <= -MIRROR_THRESHOLD:
+    score = orientation_score(source, target, new)
+    if score <= -MIRROR_THRESHOLD:
         return None
-    return C.cpu().numpy(), new
+    return C.cpu().numpy(), new, score

@@ -189,11 +189,9 @@ def cmd_prior_report(args) -> int:
 
 
 def cmd_bench_outputs(args) -> int:
-    from .bench.outputs_bench import run_outputs_bench
+    from .bench.outputs_bench import OUTPUT_PARTS, run_outputs_bench
 
     budgets = [int(b) for b in args.budgets.split(",") if b]
-    from .bench.outputs_bench import OUTPUT_PARTS
-
     parts = [p for p in args.parts.split(",") if p]
     unknown = sorted(set(parts) - set(OUTPUT_PARTS))
     if unknown:

@@ -12,7 +12,7 @@ import os
 
 import numpy as np
 
-from .mesh import save_off
+from .mesh import midpoint_subdivision, save_off
 
 # bump directions, widths and heights: deliberately asymmetric (no intrinsic symmetry)
 _BUMPS = [((0.0, 0.0, 1.0), 0.10, 0.9), ((0.9, 0.0, -0.45), 0.06, 0.6), ((-0.7, 0.5, -0.5), 0.05, 0.45),
@@ -29,15 +29,9 @@ def icosphere(subdivisions: int = 3) -> tuple[np.ndarray, np.ndarray]:
                   [4, 9, 5], [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1]], dtype=np.int64)
     v /= np.linalg.norm(v, axis=1, keepdims=True)
     for _ in range(subdivisions):
-        edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
-        uniq, inv = np.unique(edges, axis=0, return_inverse=True)
-        mid = v[uniq].mean(axis=1)
-        mid /= np.linalg.norm(mid, axis=1, keepdims=True)
-        m = inv.reshape(3, -1) + len(v)  # midpoint of edges (01, 12, 20) per face
-        a, b, c = f[:, 0], f[:, 1], f[:, 2]
-        f = np.concatenate([np.stack([a, m[0], m[2]], 1), np.stack([b, m[1], m[0]], 1),
-                            np.stack([c, m[2], m[1]], 1), np.stack([m[0], m[1], m[2]], 1)])
-        v = np.concatenate([v, mid])
+        n = len(v)
+        v, f = midpoint_subdivision(v, f)
+        v[n:] /= np.linalg.norm(v[n:], axis=1, keepdims=True)  # midpoints onto the sphere
     return v, f
 
 

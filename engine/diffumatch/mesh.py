@@ -91,6 +91,27 @@ def face_areas(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return 0.5 * np.linalg.norm(np.cross(e1, e2), axis=1)
 
 
+def mean_edge_length(verts: np.ndarray, faces: np.ndarray) -> float:
+    """Mean length of the triangles' edges (interior edges counted once per side)."""
+    e = verts[faces[:, [1, 2, 0]]] - verts[faces]
+    return float(np.linalg.norm(e, axis=2).mean())
+
+
+def midpoint_subdivision(verts: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """1-to-4 split of every triangle at its edge midpoints (new points lie on the surface).
+
+    Returns (verts (n + e, 3): the input vertices, then one midpoint per unique edge;
+    faces (4m, 3), consistently oriented with the input).
+    """
+    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    uniq, inv = np.unique(edges, axis=0, return_inverse=True)
+    m = inv.reshape(3, -1) + len(verts)  # midpoints of the edges (01, 12, 20) of each face
+    a, b, c = faces[:, 0], faces[:, 1], faces[:, 2]
+    new_f = np.concatenate([np.stack([a, m[0], m[2]], 1), np.stack([b, m[1], m[0]], 1),
+                            np.stack([c, m[2], m[1]], 1), np.stack([m[0], m[1], m[2]], 1)])
+    return np.concatenate([verts, verts[uniq].mean(axis=1)]), new_f
+
+
 def clean_mesh(verts, faces, *, normalise: bool = True, area_eps: float = 1e-12) -> CleanMesh:
     """Validate, triangulate and clean a mesh; optionally centre and scale to unit area.
 

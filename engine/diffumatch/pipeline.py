@@ -287,8 +287,8 @@ def match(source: PreparedShape, target: PreparedShape, method: str = "ini-zoomo
             t1 = time.perf_counter()
             fixed = unmirror(source, target, out.p2p, settings, should_cancel)
             if fixed is not None:
-                out.fmap, out.p2p = fixed
-                out.orientation, out.mirror_fixed = orientation_score(source, target, out.p2p), True
+                out.fmap, out.p2p, out.orientation = fixed
+                out.mirror_fixed = True
             out.timings["mirror_check"] = time.perf_counter() - t1
     else:
         raise ValueError(f"unknown method '{method}'; choose from {', '.join(METHODS)}")

@@ -234,17 +234,6 @@ def reconstruction_part(data_dir: str, n_pairs: int, cache_dir=None, log=print) 
             "arap_seconds": arap_times, "precise_seconds": precise_times, "n_target_verts": int(T.n_verts)}
 
 
-def midpoint_subdivision(verts: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """1-to-4 split of every triangle at its edge midpoints (new points lie on the surface)."""
-    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
-    uniq, inv = np.unique(edges, axis=0, return_inverse=True)
-    m = inv.reshape(3, -1) + len(verts)  # midpoints of the edges (01, 12, 20) of each face
-    a, b, c = faces[:, 0], faces[:, 1], faces[:, 2]
-    new_f = np.concatenate([np.stack([a, m[0], m[2]], 1), np.stack([b, m[1], m[0]], 1),
-                            np.stack([c, m[2], m[1]], 1), np.stack([m[0], m[1], m[2]], 1)])
-    return np.concatenate([verts, verts[uniq].mean(axis=1)]), new_f
-
-
 def precise_part(data_dir: str, n_shapes: int, cache_dir=None, log=print) -> dict:
     """Where target vertices land on the source: precise map vs vertex map, against the truth.
 
@@ -254,7 +243,8 @@ def precise_part(data_dir: str, n_shapes: int, cache_dir=None, log=print) -> dic
     point of each is its closest point on the source. The map comes from the fast
     axiomatic match; distances are on the unit-area source (x100).
     """
-    from ..outputs.proxy import decimate, mean_edge_length
+    from ..mesh import mean_edge_length, midpoint_subdivision
+    from ..outputs.proxy import decimate
     from .datasets import Dataset
 
     ds = Dataset.from_folder(data_dir)

@@ -69,7 +69,7 @@ def _mirror_probe(corr, S, T, settings: MatchSettings) -> tuple[dict, np.ndarray
         return {"mirror_detected": False, "mirror_restored": False}, corr.p2p, corr.p2p
     mirrored = sigma[corr.p2p]
     detected = orientation_score(S, T, mirrored) < MIRROR_THRESHOLD
-    fixed = unmirror(S, T, mirrored, settings) if detected else None
+    fixed = unmirror(S, T, mirrored, settings, sigma=sigma) if detected else None
     return ({"mirror_detected": bool(detected), "mirror_restored": fixed is not None}, mirrored,
             mirrored if fixed is None else fixed[1])
 

@@ -27,7 +27,7 @@ from typing import Callable
 
 import numpy as np
 
-from ..mesh import CleanMesh, clean_mesh
+from ..mesh import CleanMesh, clean_mesh, mean_edge_length
 from ..pipeline import Cancelled, Correspondence, MatchSettings, match
 from ..spectral import PreparedShape, prepare_shape
 from .precise import PreciseMap, from_vertex_map, precise_map, project_to_surface
@@ -117,11 +117,6 @@ def _from_proxy_frame(points: np.ndarray, full: CleanMesh, proxy: PreparedShape)
     if proxy.mesh is full:
         return points
     return points / proxy.mesh.scale + proxy.mesh.center
-
-
-def mean_edge_length(verts: np.ndarray, faces: np.ndarray) -> float:
-    e = verts[faces[:, [1, 2, 0]]] - verts[faces]
-    return float(np.linalg.norm(e, axis=2).mean())
 
 
 def lift_map(full_source: CleanMesh, full_target: CleanMesh, proxy_source: PreparedShape,
