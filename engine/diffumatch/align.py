@@ -40,8 +40,8 @@ import torch
 
 from . import fmaps
 from .diffusionnet import FeatureNetSettings, xyz_features
-from .mesh import mean_edge_length
-from .spectral import PreparedShape, vertex_normals
+from .mesh import farthest_point_samples, mean_edge_length
+from .spectral import PreparedShape, biharmonic_embedding, vertex_normals
 
 
 @dataclass
@@ -157,24 +157,54 @@ def _coefficients(net, shape: PreparedShape, k: int, rotation: np.ndarray | None
     return fmaps.spectral_coefficients(ops["evecs"][:, :k], ops["mass"], feats)
 
 
-def _scored_map(A_s, A_t, source, target, prior, k, k_proper, device):
-    """(residual, p2p (n_T,) of the proper map) for one candidate's descriptor coefficients."""
-    C_raw = fmaps.solve_masked_fmap(A_s, A_t)
+def _cheap_map(A_s, A_t, source, target, prior, k, k_end, device) -> np.ndarray:
+    """(n_T,) target -> source point map of one candidate's descriptor coefficients.
+
+    The masked solve (distilled mask with a prior, resolvent without) refined by ZoomOut
+    k -> k_end: the fast mode in miniature.
+    """
     if prior is not None:
         from .distill import distill_mask
 
+        C_raw = fmaps.solve_masked_fmap(A_s, A_t)
         mask = distill_mask(prior, C_raw.abs(), n_samples=32, generator=torch.Generator().manual_seed(0))
-        lam = 1.0
     else:
         ev_s = torch.as_tensor(source.evals[:k], dtype=torch.float32, device=device)
         ev_t = torch.as_tensor(target.evals[:k], dtype=torch.float32, device=device)
-        mask, lam = fmaps.resolvent_mask(ev_s, ev_t), 1.0
-    C_reg = fmaps.solve_masked_fmap(A_s, A_t, mask, lam)
+        mask = fmaps.resolvent_mask(ev_s, ev_t)
+    C_reg = fmaps.solve_masked_fmap(A_s, A_t, mask, 1.0)
     ops_s, ops_t = source.torch_ops(device), target.torch_ops(device)
-    C_prop, p2p = fmaps.zoomout(C_reg, ops_s["evecs"][:, :k_proper], ops_t["evecs"][:, :k_proper],
-                                ops_t["mass"], k_proper, step=5)
-    res = float(((C_raw - C_prop[:k, :k]) ** 2).sum() / (C_raw ** 2).sum().clamp_min(1e-12))
-    return res, p2p.cpu().numpy()
+    _, p2p = fmaps.zoomout(C_reg, ops_s["evecs"][:, :k_end], ops_t["evecs"][:, :k_end], ops_t["mass"], k_end, step=5)
+    return p2p.cpu().numpy()
+
+
+class MapDistortion:
+    """Metric distortion of target -> source point maps: how far a map is from an isometry.
+
+    ``distortion(p2p) = mean_ij |d_S(p2p(i), p2p(j)) - d_T(i, j)| / mean_ij d_T(i, j)`` over
+    ``n_samples`` farthest-point samples i, j of the target, with biharmonic distances
+    (:func:`~diffumatch.spectral.biharmonic_embedding`, unit-area shapes). It is intrinsic,
+    so it tells a map that follows the body (small) from one that crosses it: a 180-degree
+    front/back swap of a figure keeps the properness residual low but not the distances.
+    """
+
+    def __init__(self, source: PreparedShape, target: PreparedShape, n_samples: int = 200):
+        self.emb_source = biharmonic_embedding(source)
+        emb_t = biharmonic_embedding(target)
+        self.samples = farthest_point_samples(target.verts, n_samples)
+        self.d_target = _pairwise(emb_t[self.samples])
+        self._scale = max(float(self.d_target.mean()), 1e-30)
+
+    def __call__(self, p2p: np.ndarray) -> float:
+        """p2p (n_T,) target -> source. Returns the relative distortion (0 for an isometry)."""
+        d_source = _pairwise(self.emb_source[p2p[self.samples]])
+        return float(np.abs(d_source - self.d_target).mean() / self._scale)
+
+
+def _pairwise(x: np.ndarray) -> np.ndarray:
+    """(s, s) Euclidean distances between the rows of x (s, d)."""
+    sq = (x * x).sum(1)
+    return np.sqrt(np.maximum(sq[:, None] + sq[None, :] - 2.0 * x @ x.T, 0.0))
 
 
 def procrustes_rotation(src_pts: np.ndarray, tgt_pts: np.ndarray, weights: np.ndarray) -> np.ndarray:
@@ -188,32 +218,33 @@ def procrustes_rotation(src_pts: np.ndarray, tgt_pts: np.ndarray, weights: np.nd
 
 
 def estimate_rotation(source: PreparedShape, target: PreparedShape, prior=None, seed: int = 0,
-                      k: int = 30, k_proper: int = 40, n_refine: int = 3, refine_rounds: int = 2,
+                      k: int = 30, k_end: int = 40, n_refine: int = 3, refine_rounds: int = 2,
                       device: str = "cpu") -> Alignment:
-    """Choose the source rotation that makes the cheap map most proper (see module doc)."""
-    # a small network is enough to rank candidates, and it keeps 24+ forward passes cheap
+    """Choose the source rotation whose cheap map is closest to an isometry (see module doc)."""
+    # a small network is enough to rank candidates, and it keeps the forward passes cheap
     net = FeatureNetSettings(width=32, blocks=2, out=64, k_eig=64).build(seed).to(device).eval()
     A_t = _coefficients(net, target, k, None, device)
+    distortion = MapDistortion(source, target)
 
     def score(R):
-        return _scored_map(_coefficients(net, source, k, R, device), A_t, source, target, prior, k, k_proper,
-                           device)
+        p2p = _cheap_map(_coefficients(net, source, k, R, device), A_t, source, target, prior, k, k_end, device)
+        return distortion(p2p), p2p
 
     cands = plausible_rotations(source, target)
     scored = [(score(R), R) for R in cands]
     order = np.argsort([s[0][0] for s in scored])
-    best_res, best_R = np.inf, np.eye(3)
+    best_score, best_R = np.inf, np.eye(3)
     for idx in order[:n_refine]:
-        (res, p2p), R = scored[idx]
+        (value, p2p), R = scored[idx]
         for _ in range(refine_rounds):  # ICP-like: rigid fit through the candidate's own map
             R_new = procrustes_rotation(source.verts[p2p], target.verts, target.mass)
-            res_new, p2p_new = score(R_new)
-            if res_new >= res:
+            value_new, p2p_new = score(R_new)
+            if value_new >= value:
                 break
-            res, p2p, R = res_new, p2p_new, R_new
-        if res < best_res:
-            best_res, best_R = res, R
-    return Alignment(best_R, best_res, [s[0][0] for s in scored], len(cands))
+            value, p2p, R = value_new, p2p_new, R_new
+        if value < best_score:
+            best_score, best_R = value, R
+    return Alignment(best_R, best_score, [s[0][0] for s in scored], len(cands))
 
 
 def orientation_score(source: PreparedShape, target: PreparedShape, p2p: np.ndarray) -> float:

@@ -97,6 +97,19 @@ def mean_edge_length(verts: np.ndarray, faces: np.ndarray) -> float:
     return float(np.linalg.norm(e, axis=2).mean())
 
 
+def farthest_point_samples(verts: np.ndarray, n: int, start: int = 0) -> np.ndarray:
+    """(min(n, len(verts)),) vertex indices spread over the shape by greedy farthest-point
+    sampling in Euclidean distance, starting at vertex ``start`` (deterministic)."""
+    n = min(int(n), len(verts))
+    idx = np.empty(n, dtype=np.int64)
+    idx[0] = start
+    dist = np.linalg.norm(verts - verts[start], axis=1)
+    for i in range(1, n):
+        idx[i] = int(np.argmax(dist))
+        dist = np.minimum(dist, np.linalg.norm(verts - verts[idx[i]], axis=1))
+    return idx
+
+
 def midpoint_subdivision(verts: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """1-to-4 split of every triangle at its edge midpoints (new points lie on the surface).
 

@@ -144,6 +144,19 @@ def eigenbasis(stiffness: sp.spmatrix, mass: np.ndarray, k: int) -> tuple[np.nda
     return evals, evecs
 
 
+def biharmonic_embedding(shape: PreparedShape) -> np.ndarray:
+    """(n, k') spectral embedding whose Euclidean distances are biharmonic distances.
+
+    ``d_B(i, j)^2 = sum_k (phi_k(i) - phi_k(j))^2 / lambda_k^2`` over the non-constant
+    eigenpairs (Lipman et al. 2010): an intrinsic, smooth stand-in for geodesic distance
+    that needs no extra solve. The 1 / lambda^2 decay makes the truncated basis enough.
+    Zero eigenvalues (one per connected part) are left out, so distances between loose
+    parts are not meaningful.
+    """
+    keep = shape.evals > 1e-8 * max(float(shape.evals.max()), 1e-30)
+    return shape.evecs[:, keep] / shape.evals[keep][None, :]
+
+
 def vertex_normals(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(n, 3) area-weighted unit vertex normals (isolated cases fall back to +z)."""
     fn = np.cross(verts[faces[:, 1]] - verts[faces[:, 0]], verts[faces[:, 2]] - verts[faces[:, 0]])
