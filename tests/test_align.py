@@ -94,3 +94,53 @@ def test_probe_runs_pick_the_rotation_of_a_rotated_copy(small_creature):
     al = probe_rotation(src, tgt, load_prior(None, "cpu"), ZeroShotSettings(net=FeatureNetSettings(k_eig=60)), 10)
     assert _angle_deg(al.rotation, R) < 10.0
     assert al.n_candidates == len(al.scores) < 24
+
+
+def test_distortion_tells_an_isometry_from_a_front_back_swap(small_creature):
+    from scipy.spatial import cKDTree
+
+    from diffumatch.align import MapDistortion
+
+    v, f = small_creature
+    R = Rotation.from_euler("xyz", [50, -120, 25], degrees=True).as_matrix()
+    src, tgt = prepare_shape(v, f, k=60), prepare_shape(v @ R.T, f, k=60)
+    distortion = MapDistortion(src, tgt, n_samples=100)
+    ident = np.arange(len(v))
+    assert distortion(ident) < 1e-6  # intrinsic: the rigid motion does not count
+    # the map a 180-degree turn about the shortest principal axis gives (head <-> tail)
+    w, axes = np.linalg.eigh(np.cov(src.verts.T))
+    turn = Rotation.from_rotvec(np.pi * axes[:, 0]).as_matrix()
+    swapped = cKDTree(src.verts).query(src.verts @ turn.T)[1]
+    scrambled = np.random.default_rng(0).permutation(len(v))
+    assert distortion(swapped) > 0.07 and distortion(scrambled) > 0.2  # measured: 0.106, 0.311
+    assert distortion(swapped) < distortion(scrambled)
+
+
+def test_other_candidates_are_scored_when_no_plausible_map_is_good(small_creature):
+    v, f = _elongated(small_creature)
+    R = Rotation.from_euler("xyz", [50, -120, 25], degrees=True).as_matrix()
+    src, tgt = prepare_shape(v, f, k=60), prepare_shape(v @ R.T, f, k=60)
+    n_plausible = len(plausible_rotations(src, tgt))
+    assert estimate_rotation(src, tgt, expand_above=np.inf).n_candidates == n_plausible < 24
+    al = estimate_rotation(src, tgt, expand_above=-1.0)
+    assert al.n_candidates == len(al.scores) == 24
+    assert _angle_deg(al.rotation, R) < 3.0
+
+
+def test_farthest_point_samples_spread_and_repeat(small_creature):
+    from diffumatch.mesh import farthest_point_samples
+
+    v, _ = small_creature
+    idx = farthest_point_samples(v, 50, start=3)
+    assert idx[0] == 3 and len(np.unique(idx)) == 50
+    assert np.array_equal(idx, farthest_point_samples(v, 50, start=3))
+    assert len(farthest_point_samples(v[:10], 50)) == 10
+
+
+def test_biharmonic_embedding_skips_the_constant_modes_of_loose_parts(small_creature):
+    from diffumatch.spectral import biharmonic_embedding
+
+    v, f = small_creature
+    two = prepare_shape(np.concatenate([v, v + 5.0]), np.concatenate([f, f + len(v)]), k=40)
+    emb = biharmonic_embedding(two)
+    assert np.isfinite(emb).all() and emb.shape == (2 * len(v), 38)

@@ -6,23 +6,25 @@ the source such that ``R @ x_source`` is expressed in the target's frame:
 
 1. candidates: the proper rotations that map the source's principal axes onto
    the target's (axis permutations x sign flips with det = +1, 24 in all), keeping
-   only the plausible ones (:func:`plausible_rotations`, 4 to 24);
-2. each candidate is scored by the pipeline itself: the properness residual
-   ``||C_raw - C_proper||^2 / ||C_raw||^2`` of a cheap map (small random
-   DiffusionNet, raw 30x30 map, masked solve, ZoomOut 30->40). A map that is
-   consistent with some point map has a small residual;
+   only the plausible ones (:func:`plausible_rotations`: axes of clearly different
+   extent stay in order, so a standing figure's height axis maps to the target's;
+   4 or 8 of the 24 for figures and animals, all 24 for a near-isotropic blob);
+2. each candidate gets a cheap map (small random DiffusionNet fed the rotated XYZ,
+   resolvent-masked 30x30 solve, ZoomOut 30->40) and is scored by that map's metric
+   distortion (:class:`MapDistortion`, biharmonic distances). Only the right
+   orientation lets the XYZ features produce a near-isometric map; a 180-degree
+   front/back swap gives a map that stays proper (it is consistent with *a* point
+   map) but crosses the body. If no plausible candidate scores well, the other
+   principal-axis candidates are scored too;
 3. the best candidates are refined by a rigid Procrustes fit through their map
-   (ICP-like, a few rounds) and re-scored.
+   (ICP-like, a few rounds, kept while the distortion drops) and the least distorted wins.
 
-That cheap score is weak on articulated shapes: on the first 40 SCAPE_a pairs it picks a
-candidate within 30 degrees of the true relative rotation on 21 (docs/BENCHMARKS.md). The
-full mode can afford a stronger one, :func:`probe_rotation`: a short zero-shot run (the
-real optimiser, ``probe_steps`` steps) per *plausible* candidate, scored by its relative
-properness ``L_proper / ||C_raw||^2``; the right orientation usually becomes proper within
-a few steps and a wrong one does not (not always: a front/back-swapped run can look more
-proper than the right one; the alignment table in docs/BENCHMARKS.md counts wrong picks). Plausible candidates (:func:`plausible_rotations`) keep axes of
-clearly different extent in order (a standing figure's height axis maps to the target's),
-which leaves 4 or 8 of the 24 for figures and animals (all 24 for a near-isotropic blob).
+The properness residual ``||C_raw - C_proper||^2 / ||C_raw||^2`` scored the candidates
+before; on articulated pairs it stays near 1 for every candidate and picked a wrong one
+on 19 of the first 40 SCAPE_a pairs (docs/BENCHMARKS.md, alignment table).
+The full mode uses :func:`probe_rotation`: a short zero-shot run (the real optimiser,
+``probe_steps`` steps) per plausible candidate, scored by its relative properness
+``L_proper / ||C_raw||^2``.
 
 :func:`orientation_score` tells an orientation-preserving map (> 0) from a mirrored
 one (< 0) by the sign of mapped triangle normals against the source's normals. A map
@@ -219,8 +221,13 @@ def procrustes_rotation(src_pts: np.ndarray, tgt_pts: np.ndarray, weights: np.nd
 
 def estimate_rotation(source: PreparedShape, target: PreparedShape, prior=None, seed: int = 0,
                       k: int = 30, k_end: int = 40, n_refine: int = 3, refine_rounds: int = 2,
-                      device: str = "cpu") -> Alignment:
-    """Choose the source rotation whose cheap map is closest to an isometry (see module doc)."""
+                      expand_above: float = 0.25, device: str = "cpu") -> Alignment:
+    """Choose the source rotation whose cheap map is closest to an isometry (see module doc).
+
+    ``expand_above``: if no plausible candidate's map has a distortion below this, the
+    other principal-axis candidates are scored too (a pose can reorder a figure's two
+    short axes: arms held forward make a body deeper than it is wide).
+    """
     # a small network is enough to rank candidates, and it keeps the forward passes cheap
     net = FeatureNetSettings(width=32, blocks=2, out=64, k_eig=64).build(seed).to(device).eval()
     A_t = _coefficients(net, target, k, None, device)
@@ -232,6 +239,10 @@ def estimate_rotation(source: PreparedShape, target: PreparedShape, prior=None, 
 
     cands = plausible_rotations(source, target)
     scored = [(score(R), R) for R in cands]
+    if min(v for (v, _), _ in scored) > expand_above:
+        rest = [R for R in candidate_rotations(source, target) if not any(np.allclose(R, P) for P in cands)]
+        scored += [(score(R), R) for R in rest]
+        cands = cands + rest
     order = np.argsort([s[0][0] for s in scored])
     best_score, best_R = np.inf, np.eye(3)
     for idx in order[:n_refine]:
