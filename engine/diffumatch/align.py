@@ -22,9 +22,10 @@ the source such that ``R @ x_source`` is expressed in the target's frame:
 The properness residual ``||C_raw - C_proper||^2 / ||C_raw||^2`` scored the candidates
 before; on articulated pairs it stays near 1 for every candidate and picked a wrong one
 on 19 of the first 40 SCAPE_a pairs (docs/BENCHMARKS.md, alignment table).
-The full mode uses :func:`probe_rotation`: a short zero-shot run (the real optimiser,
-``probe_steps`` steps) per plausible candidate, scored by its relative properness
-``L_proper / ||C_raw||^2``.
+The full mode can afford better maps, :func:`probe_rotation`: a short zero-shot run (the
+real optimiser, ``probe_steps`` steps) per plausible candidate, whose map is scored by the
+same distortion (its relative properness ``L_proper / ||C_raw||^2`` did this before and
+picked a front/back swap on 2 of the first 10 SCAPE_a pairs that the distortion gets right).
 
 :func:`orientation_score` tells an orientation-preserving map (> 0) from a mirrored
 one (< 0) by the sign of mapped triangle normals against the source's normals. A map
@@ -110,38 +111,40 @@ def probe_rotation(source: PreparedShape, target: PreparedShape, prior, settings
                    progress=None, should_cancel=None, refine: bool = True) -> Alignment:
     """Choose among :func:`plausible_rotations` by short zero-shot runs (see module doc).
 
+    Each candidate's probe map (its raw map after ``probe_steps`` steps, ZoomOut 30 -> 60)
+    is scored by its metric distortion (:class:`MapDistortion`); the least distorted wins.
     The principal-axis candidates are only as good as the axes (pose changes tilt them by
     20-30 degrees), so with ``refine`` the winner is corrected by a rigid Procrustes fit
-    through its own map (ZoomOut 30 -> 60 of the probe's map), unless that fit turns it by
-    more than 45 degrees (then the map is too poor to trust).
+    through its probe map, unless that fit turns it by more than 45 degrees (then the map
+    is too poor to trust).
 
     Args:
         settings: the :class:`diffumatch.zeroshot.ZeroShotSettings` of the real run (seed,
             network, losses); each probe runs ``probe_steps`` of it.
         progress: optional ``progress(i, n)`` after each candidate.
     Returns:
-        :class:`Alignment` whose ``scores`` are the candidates' relative properness.
+        :class:`Alignment` whose ``scores`` are the candidates' distortions.
     """
     from .zeroshot import optimise_pair
 
     probe = replace(settings, iterations=probe_steps, snapshots=(), stop_tol=0.0, final_map="raw")
+    ops_s, ops_t = source.torch_ops(settings.device), target.torch_ops(settings.device)
+    k_end = min(60, ops_s["evecs"].shape[1], ops_t["evecs"].shape[1])
+    distortion = MapDistortion(source, target)
     cands = plausible_rotations(source, target)
     scores, maps = [], []
     for i, R in enumerate(cands):
         res = optimise_pair(source, target, prior, probe, should_cancel=should_cancel, source_rotation=R)
-        C_raw = torch.stack([res.C12, fmaps.solve_masked_fmap(res.A_tgt, res.A_src)])
-        scores.append(res.history[-1]["proper"] / float((C_raw ** 2).sum(dim=(1, 2)).mean().clamp_min(1e-12)))
-        maps.append(res.C12)
+        _, p2p = fmaps.zoomout(res.C12, ops_s["evecs"][:, :k_end], ops_t["evecs"][:, :k_end], ops_t["mass"],
+                               k_end, step=10)
+        maps.append(p2p.cpu().numpy())
+        scores.append(distortion(maps[-1]))
         if progress is not None:
             progress(i + 1, len(cands))
     best = int(np.argmin(scores))
     R = cands[best]
     if refine:
-        ops_s, ops_t = source.torch_ops(settings.device), target.torch_ops(settings.device)
-        k_end = min(60, ops_s["evecs"].shape[1], ops_t["evecs"].shape[1])
-        _, p2p = fmaps.zoomout(maps[best], ops_s["evecs"][:, :k_end], ops_t["evecs"][:, :k_end], ops_t["mass"],
-                               k_end, step=10)
-        R_fit = procrustes_rotation(source.verts[p2p.cpu().numpy()], target.verts, target.mass)
+        R_fit = procrustes_rotation(source.verts[maps[best]], target.verts, target.mass)
         if rotation_angle_deg(R_fit, R) <= 45.0:
             R = R_fit
     return Alignment(R, scores[best], scores, len(cands))
