@@ -162,24 +162,15 @@ def _coefficients(net, shape: PreparedShape, k: int, rotation: np.ndarray | None
     return fmaps.spectral_coefficients(ops["evecs"][:, :k], ops["mass"], feats)
 
 
-def _cheap_map(A_s, A_t, source, target, prior, k, k_end, device) -> np.ndarray:
-    """(n_T,) target -> source point map of one candidate's descriptor coefficients.
+def _cheap_map(A_s, A_t, source, target, settings, mask_kind: str, prior, k_end: int) -> np.ndarray:
+    """(n_T,) target -> source point map of one candidate's descriptor coefficients: the
+    method's own masked solve (:func:`~diffumatch.pipeline.initial_map`) refined by ZoomOut
+    k_init -> k_end, i.e. the fast mode in miniature."""
+    from .pipeline import initial_map
 
-    The masked solve (distilled mask with a prior, resolvent without) refined by ZoomOut
-    k -> k_end: the fast mode in miniature.
-    """
-    if prior is not None:
-        from .distill import distill_mask
-
-        C_raw = fmaps.solve_masked_fmap(A_s, A_t)
-        mask = distill_mask(prior, C_raw.abs(), n_samples=32, generator=torch.Generator().manual_seed(0))
-    else:
-        ev_s = torch.as_tensor(source.evals[:k], dtype=torch.float32, device=device)
-        ev_t = torch.as_tensor(target.evals[:k], dtype=torch.float32, device=device)
-        mask = fmaps.resolvent_mask(ev_s, ev_t)
-    C_reg = fmaps.solve_masked_fmap(A_s, A_t, mask, 1.0)
-    ops_s, ops_t = source.torch_ops(device), target.torch_ops(device)
-    _, p2p = fmaps.zoomout(C_reg, ops_s["evecs"][:, :k_end], ops_t["evecs"][:, :k_end], ops_t["mass"], k_end, step=5)
+    C = initial_map(mask_kind, A_s, A_t, source, target, settings, prior)
+    ops_s, ops_t = source.torch_ops(settings.device), target.torch_ops(settings.device)
+    _, p2p = fmaps.zoomout(C, ops_s["evecs"][:, :k_end], ops_t["evecs"][:, :k_end], ops_t["mass"], k_end, step=5)
     return p2p.cpu().numpy()
 
 
@@ -222,22 +213,32 @@ def procrustes_rotation(src_pts: np.ndarray, tgt_pts: np.ndarray, weights: np.nd
     return U @ D @ Vt
 
 
-def estimate_rotation(source: PreparedShape, target: PreparedShape, prior=None, seed: int = 0,
-                      k: int = 30, k_end: int = 40, n_refine: int = 3, refine_rounds: int = 2,
-                      expand_above: float = 0.25, device: str = "cpu") -> Alignment:
+def estimate_rotation(source: PreparedShape, target: PreparedShape, settings=None, prior=None,
+                      mask_kind: str = "resolvent", k_end: int = 40, n_refine: int = 3, refine_rounds: int = 2,
+                      expand_above: float = 0.25) -> Alignment:
     """Choose the source rotation whose cheap map is closest to an isometry (see module doc).
 
-    ``expand_above``: if no plausible candidate's map has a distortion below this, the
-    other principal-axis candidates are scored too (a pose can reorder a figure's two
-    short axes: arms held forward make a body deeper than it is wide).
+    Args:
+        settings: the pipeline's :class:`~diffumatch.pipeline.MatchSettings` (seed, k_init,
+            masks, device; default settings if None).
+        mask_kind: the method's mask ('resolvent', 'laplacian', or 'diffmask' with ``prior``);
+            the distilled mask uses 32 noisy samples here, enough to rank candidates.
+        expand_above: if no plausible candidate's map has a distortion below this, the
+            other principal-axis candidates are scored too (a pose can reorder a figure's two
+            short axes: arms held forward make a body deeper than it is wide).
     """
+    from .pipeline import MatchSettings
+
+    settings = replace(settings or MatchSettings(), mask_samples=32)
+    k, dev = settings.k_init, settings.device
     # a small network is enough to rank candidates, and it keeps the forward passes cheap
-    net = FeatureNetSettings(width=32, blocks=2, out=64, k_eig=64).build(seed).to(device).eval()
-    A_t = _coefficients(net, target, k, None, device)
+    net = FeatureNetSettings(width=32, blocks=2, out=64, k_eig=64).build(settings.seed).to(dev).eval()
+    A_t = _coefficients(net, target, k, None, dev)
     distortion = MapDistortion(source, target)
 
     def score(R):
-        p2p = _cheap_map(_coefficients(net, source, k, R, device), A_t, source, target, prior, k, k_end, device)
+        p2p = _cheap_map(_coefficients(net, source, k, R, dev), A_t, source, target, settings, mask_kind, prior,
+                         k_end)
         return distortion(p2p), p2p
 
     cands = plausible_rotations(source, target)

@@ -269,7 +269,8 @@ def match(source: PreparedShape, target: PreparedShape, method: str = "ini-zoomo
                 rotation = probe_rotation(source, target, prior, zs, settings.align_probe_steps, probe_progress,
                                           should_cancel).rotation
             else:
-                rotation = estimate_rotation(source, target, prior, settings.seed, device=settings.device).rotation
+                kind = "diffmask" if method == "diffumatch" else method[len("ini-zoomout-"):]
+                rotation = estimate_rotation(source, target, settings, prior, kind).rotation
             t_align = time.perf_counter() - t1
             if progress:
                 progress("align", 0.1)

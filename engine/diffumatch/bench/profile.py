@@ -70,6 +70,32 @@ def _full_mode_timings(names, shapes, settings, prior, n_pairs: int) -> dict:
     return {f"full mode match, {it} steps (bases cached)": totals, **per_step}
 
 
+def _alignment_timings(names, meshes, shapes, settings) -> dict:
+    """The fast (resolvent) mode on a randomly rotated target, with and without ``--align auto``.
+
+    The ratio of the two is the cost of alignment (issue 7 asks for at most 2x).
+    """
+    from dataclasses import replace
+
+    from .run import random_rotation
+
+    aligned = replace(settings, align="auto")
+    plain, auto, align_only = [], [], []
+    for i, (a, b) in enumerate(zip(names[:-1], names[1:])):
+        v, f = meshes[b]
+        T = prepare_shape(v @ random_rotation(0, i).T, f)  # prepared before the clock starts
+        t0 = time.perf_counter()
+        match(shapes[a], T, "ini-zoomout-resolvent", settings)
+        plain.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        corr = match(shapes[a], T, "ini-zoomout-resolvent", aligned)
+        auto.append(time.perf_counter() - t0)
+        align_only.append(corr.timings["align"])
+    return {"ini-zoomout-resolvent match, rotated target, --align none": plain,
+            "ini-zoomout-resolvent match, rotated target, --align auto": auto,
+            "alignment alone (estimate_rotation), rotated target": align_only}
+
+
 def profile_timings(data_dir: str, n_shapes: int = 5, docs: str | None = "docs",
                     settings: MatchSettings | None = None, full_pairs: int = 0) -> dict:
     """Time the stages on the first ``n_shapes`` shapes of the dataset's protocol and record them.
@@ -115,6 +141,7 @@ def profile_timings(data_dir: str, n_shapes: int = 5, docs: str | None = "docs",
         f"ZoomOut {settings.k_init}->{settings.k_final} step {settings.zoomout_step}": zo,
         "ini-zoomout-resolvent match (bases cached)": total,
     }
+    rows.update(_alignment_timings(names, meshes, shapes, settings))
     rows.update(_fast_mode_timings(names, meshes, shapes, settings))
     if full_pairs > 0:
         from ..prior.weights import load_prior
