@@ -83,6 +83,7 @@ def test_plausible_candidates_keep_the_long_axis(small_creature):
 
 def test_probe_runs_pick_the_rotation_of_a_rotated_copy(small_creature):
     from diffumatch.diffusionnet import FeatureNetSettings
+    from diffumatch.pipeline import MatchSettings
     from diffumatch.prior.weights import load_prior
     from diffumatch.zeroshot import ZeroShotSettings
 
@@ -91,9 +92,15 @@ def test_probe_runs_pick_the_rotation_of_a_rotated_copy(small_creature):
     from diffumatch.demo import bend
 
     src, tgt = prepare_shape(v, f, k=60), prepare_shape(bend(v, 0.3) @ R.T, f, k=60)
-    al = probe_rotation(src, tgt, load_prior(None, "cpu"), ZeroShotSettings(net=FeatureNetSettings(k_eig=60)), 10)
+    settings = MatchSettings(zero_shot=ZeroShotSettings(net=FeatureNetSettings(k_eig=60)))
+    al = probe_rotation(src, tgt, load_prior(None, "cpu"), settings, 10)
     assert _angle_deg(al.rotation, R) < 10.0
-    assert al.n_candidates == len(al.scores) < 24
+    n_plausible = len(plausible_rotations(src, tgt))
+    assert al.n_candidates == len(al.scores) == n_plausible < 24
+    # no probe is good enough: two more candidates, ranked by cheap maps, are probed as well
+    wide = probe_rotation(src, tgt, load_prior(None, "cpu"), settings, 10, expand_above=-1.0, n_extra=2)
+    assert wide.n_candidates == len(wide.scores) == n_plausible + 2
+    assert _angle_deg(wide.rotation, R) < 10.0
 
 
 def test_distortion_tells_an_isometry_from_a_front_back_swap(small_creature):

@@ -108,39 +108,53 @@ def plausible_rotations(source: PreparedShape, target: PreparedShape, ratio: flo
 
 
 def probe_rotation(source: PreparedShape, target: PreparedShape, prior, settings, probe_steps: int = 10,
-                   progress=None, should_cancel=None, refine: bool = True) -> Alignment:
+                   progress=None, should_cancel=None, refine: bool = True, expand_above: float = 0.25,
+                   n_extra: int = 2) -> Alignment:
     """Choose among :func:`plausible_rotations` by short zero-shot runs (see module doc).
 
     Each candidate's probe map (its raw map after ``probe_steps`` steps, ZoomOut 30 -> 60)
     is scored by its metric distortion (:class:`MapDistortion`); the least distorted wins.
-    The principal-axis candidates are only as good as the axes (pose changes tilt them by
-    20-30 degrees), so with ``refine`` the winner is corrected by a rigid Procrustes fit
+    If none scores below ``expand_above``, the other principal-axis candidates are ranked
+    by cheap maps (:func:`estimate_rotation`'s) and the best ``n_extra`` of them are probed
+    too. The principal-axis candidates are only as good as the axes (pose changes tilt them
+    by 20-30 degrees), so with ``refine`` the winner is corrected by a rigid Procrustes fit
     through its probe map, unless that fit turns it by more than 45 degrees (then the map
     is too poor to trust).
 
     Args:
-        settings: the :class:`diffumatch.zeroshot.ZeroShotSettings` of the real run (seed,
-            network, losses); each probe runs ``probe_steps`` of it.
+        settings: the pipeline's :class:`~diffumatch.pipeline.MatchSettings`; each probe runs
+            ``probe_steps`` of its zero-shot settings (seed, network, losses).
         progress: optional ``progress(i, n)`` after each candidate.
     Returns:
-        :class:`Alignment` whose ``scores`` are the candidates' distortions.
+        :class:`Alignment` whose ``scores`` are the probed candidates' distortions.
     """
     from .zeroshot import optimise_pair
 
-    probe = replace(settings, iterations=probe_steps, snapshots=(), stop_tol=0.0, final_map="raw")
+    zs = replace(settings.zero_shot, seed=settings.seed, device=settings.device)
+    probe = replace(zs, iterations=probe_steps, snapshots=(), stop_tol=0.0, final_map="raw")
     ops_s, ops_t = source.torch_ops(settings.device), target.torch_ops(settings.device)
     k_end = min(60, ops_s["evecs"].shape[1], ops_t["evecs"].shape[1])
     distortion = MapDistortion(source, target)
     cands = plausible_rotations(source, target)
     scores, maps = [], []
-    for i, R in enumerate(cands):
-        res = optimise_pair(source, target, prior, probe, should_cancel=should_cancel, source_rotation=R)
-        _, p2p = fmaps.zoomout(res.C12, ops_s["evecs"][:, :k_end], ops_t["evecs"][:, :k_end], ops_t["mass"],
-                               k_end, step=10)
-        maps.append(p2p.cpu().numpy())
-        scores.append(distortion(maps[-1]))
-        if progress is not None:
-            progress(i + 1, len(cands))
+
+    def run_probes(rotations, n_total):
+        for R in rotations:
+            res = optimise_pair(source, target, prior, probe, should_cancel=should_cancel, source_rotation=R)
+            _, p2p = fmaps.zoomout(res.C12, ops_s["evecs"][:, :k_end], ops_t["evecs"][:, :k_end], ops_t["mass"],
+                                   k_end, step=10)
+            maps.append(p2p.cpu().numpy())
+            scores.append(distortion(maps[-1]))
+            if progress is not None:
+                progress(len(scores), n_total)
+
+    run_probes(cands, len(cands))
+    if min(scores) > expand_above and n_extra > 0:
+        cheap = _CheapScorer(source, target, settings, "diffmask", prior, distortion)
+        rest = _other_candidates(source, target, cands)
+        extra = [rest[i] for i in np.argsort([cheap(R)[0] for R in rest])[:n_extra]]
+        run_probes(extra, len(cands) + len(extra))
+        cands = cands + extra
     best = int(np.argmin(scores))
     R = cands[best]
     if refine:
@@ -213,38 +227,52 @@ def procrustes_rotation(src_pts: np.ndarray, tgt_pts: np.ndarray, weights: np.nd
     return U @ D @ Vt
 
 
+class _CheapScorer:
+    """``scorer(R) -> (distortion, p2p (n_T,))`` of the cheap map for source rotation R."""
+
+    def __init__(self, source, target, settings, mask_kind: str, prior, distortion: MapDistortion,
+                 k_end: int = 40):
+        self.source, self.target, self.prior, self.distortion = source, target, prior, distortion
+        # the distilled mask with 32 noisy samples is enough to rank candidates
+        self.settings, self.mask_kind, self.k_end = replace(settings, mask_samples=32), mask_kind, k_end
+        # a small network is enough too, and it keeps the forward passes cheap
+        self.net = FeatureNetSettings(width=32, blocks=2, out=64, k_eig=64).build(settings.seed)
+        self.net = self.net.to(settings.device).eval()
+        self.A_t = _coefficients(self.net, target, settings.k_init, None, settings.device)
+
+    def __call__(self, R: np.ndarray):
+        s = self.settings
+        A_s = _coefficients(self.net, self.source, s.k_init, R, s.device)
+        p2p = _cheap_map(A_s, self.A_t, self.source, self.target, s, self.mask_kind, self.prior, self.k_end)
+        return self.distortion(p2p), p2p
+
+
+def _other_candidates(source, target, taken: list) -> list:
+    """The candidates of :func:`candidate_rotations` not in ``taken``."""
+    return [R for R in candidate_rotations(source, target) if not any(np.allclose(R, P) for P in taken)]
+
+
 def estimate_rotation(source: PreparedShape, target: PreparedShape, settings=None, prior=None,
-                      mask_kind: str = "resolvent", k_end: int = 40, n_refine: int = 3, refine_rounds: int = 2,
+                      mask_kind: str = "resolvent", n_refine: int = 3, refine_rounds: int = 2,
                       expand_above: float = 0.25) -> Alignment:
     """Choose the source rotation whose cheap map is closest to an isometry (see module doc).
 
     Args:
         settings: the pipeline's :class:`~diffumatch.pipeline.MatchSettings` (seed, k_init,
             masks, device; default settings if None).
-        mask_kind: the method's mask ('resolvent', 'laplacian', or 'diffmask' with ``prior``);
-            the distilled mask uses 32 noisy samples here, enough to rank candidates.
+        mask_kind: the method's mask ('resolvent', 'laplacian', or 'diffmask' with ``prior``).
         expand_above: if no plausible candidate's map has a distortion below this, the
             other principal-axis candidates are scored too (a pose can reorder a figure's two
             short axes: arms held forward make a body deeper than it is wide).
     """
     from .pipeline import MatchSettings
 
-    settings = replace(settings or MatchSettings(), mask_samples=32)
-    k, dev = settings.k_init, settings.device
-    # a small network is enough to rank candidates, and it keeps the forward passes cheap
-    net = FeatureNetSettings(width=32, blocks=2, out=64, k_eig=64).build(settings.seed).to(dev).eval()
-    A_t = _coefficients(net, target, k, None, dev)
-    distortion = MapDistortion(source, target)
-
-    def score(R):
-        p2p = _cheap_map(_coefficients(net, source, k, R, dev), A_t, source, target, settings, mask_kind, prior,
-                         k_end)
-        return distortion(p2p), p2p
-
+    score = _CheapScorer(source, target, settings or MatchSettings(), mask_kind, prior,
+                         MapDistortion(source, target))
     cands = plausible_rotations(source, target)
     scored = [(score(R), R) for R in cands]
     if min(v for (v, _), _ in scored) > expand_above:
-        rest = [R for R in candidate_rotations(source, target) if not any(np.allclose(R, P) for P in cands)]
+        rest = _other_candidates(source, target, cands)
         scored += [(score(R), R) for R in rest]
         cands = cands + rest
     order = np.argsort([s[0][0] for s in scored])

@@ -260,13 +260,11 @@ def match(source: PreparedShape, target: PreparedShape, method: str = "ini-zoomo
             if method == "diffumatch" and settings.align_probe_steps > 0:
                 from .align import probe_rotation
 
-                zs = replace(settings.zero_shot, seed=settings.seed, device=settings.device)
-
                 def probe_progress(i, n):
                     if progress:
                         progress(f"aligning, candidate {i}/{n}", 0.1 * i / n)
 
-                rotation = probe_rotation(source, target, prior, zs, settings.align_probe_steps, probe_progress,
+                rotation = probe_rotation(source, target, prior, settings, settings.align_probe_steps, probe_progress,
                                           should_cancel).rotation
             else:
                 kind = "diffmask" if method == "diffumatch" else method[len("ini-zoomout-"):]
