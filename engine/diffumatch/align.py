@@ -114,9 +114,10 @@ def probe_rotation(source: PreparedShape, target: PreparedShape, prior, settings
 
     Each candidate's probe map (its raw map after ``probe_steps`` steps, ZoomOut 30 -> 60)
     is scored by its metric distortion (:class:`MapDistortion`); the least distorted wins.
-    If none scores below ``expand_above``, the other principal-axis candidates are ranked
-    by cheap maps (:func:`estimate_rotation`'s) and the best ``n_extra`` of them are probed
-    too. The principal-axis candidates are only as good as the axes (pose changes tilt them
+    If no plausible candidate's cheap map (:func:`estimate_rotation`'s) scores below
+    ``expand_above``, the other principal-axis candidates are ranked by (resolvent) cheap maps too and
+    the best ``n_extra`` of them are probed as well (a wrong candidate's probe map can look
+    near-isometric, 0.19 on FAUST_r 080->086, where the cheap maps say 0.41 against 0.04). The principal-axis candidates are only as good as the axes (pose changes tilt them
     by 20-30 degrees), so with ``refine`` the winner is corrected by a rigid Procrustes fit
     through its probe map, unless that fit turns it by more than 45 degrees (then the map
     is too poor to trust).
@@ -136,25 +137,20 @@ def probe_rotation(source: PreparedShape, target: PreparedShape, prior, settings
     k_end = min(60, ops_s["evecs"].shape[1], ops_t["evecs"].shape[1])
     distortion = MapDistortion(source, target)
     cands = plausible_rotations(source, target)
+    if n_extra > 0:  # probe maps of wrong candidates can look near-isometric; cheap ones less so
+        cheap = _CheapScorer(source, target, settings, "resolvent", None, distortion)
+        if min(cheap(R)[0] for R in cands) > expand_above:
+            rest = _other_candidates(source, target, cands)
+            cands = cands + [rest[i] for i in np.argsort([cheap(R)[0] for R in rest])[:n_extra]]
     scores, maps = [], []
-
-    def run_probes(rotations, n_total):
-        for R in rotations:
-            res = optimise_pair(source, target, prior, probe, should_cancel=should_cancel, source_rotation=R)
-            _, p2p = fmaps.zoomout(res.C12, ops_s["evecs"][:, :k_end], ops_t["evecs"][:, :k_end], ops_t["mass"],
-                                   k_end, step=10)
-            maps.append(p2p.cpu().numpy())
-            scores.append(distortion(maps[-1]))
-            if progress is not None:
-                progress(len(scores), n_total)
-
-    run_probes(cands, len(cands))
-    if min(scores) > expand_above and n_extra > 0:
-        cheap = _CheapScorer(source, target, settings, "diffmask", prior, distortion)
-        rest = _other_candidates(source, target, cands)
-        extra = [rest[i] for i in np.argsort([cheap(R)[0] for R in rest])[:n_extra]]
-        run_probes(extra, len(cands) + len(extra))
-        cands = cands + extra
+    for i, R in enumerate(cands):
+        res = optimise_pair(source, target, prior, probe, should_cancel=should_cancel, source_rotation=R)
+        _, p2p = fmaps.zoomout(res.C12, ops_s["evecs"][:, :k_end], ops_t["evecs"][:, :k_end], ops_t["mass"],
+                               k_end, step=10)
+        maps.append(p2p.cpu().numpy())
+        scores.append(distortion(maps[-1]))
+        if progress is not None:
+            progress(i + 1, len(cands))
     best = int(np.argmin(scores))
     R = cands[best]
     if refine:
