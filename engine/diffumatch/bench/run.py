@@ -129,6 +129,8 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
     """
     from tqdm import tqdm
 
+    # the code that runs is the code at the start (commits made during a long run don't count)
+    git_rev = git_revision(os.path.dirname(os.path.abspath(__file__)))
     ds = Dataset.from_folder(data_dir)
     protocol_name, pairs = make_pairs(ds, protocol)
     if limit:
@@ -205,7 +207,7 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
         "median_seconds_per_pair": float(statistics.median(r["seconds"] for r in records)) if records else 0.0,
         "median_prepare_seconds": float(statistics.median(prep_seconds.values())) if prep_seconds else 0.0,
         "peak_rss_mb": peak_rss_mb(), "machine": machine_description(), "date": today(),
-        "git_rev": git_revision(os.path.dirname(os.path.abspath(__file__))),
+        "git_rev": git_rev,
         "settings": dataclasses.asdict(settings), "rotate_target": rotate_target, "gt_align": gt_align, "pck_thresholds": PCK_THRESHOLDS.round(5).tolist(),
         "pck": pck.round(4).tolist(),
     }
