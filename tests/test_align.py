@@ -15,7 +15,7 @@ def test_rotated_copy_recovers_the_rotation(creature):
     R = Rotation.from_euler("xyz", [50, -120, 25], degrees=True).as_matrix()
     src, tgt = prepare_shape(v, f), prepare_shape(v @ R.T, f)
     al = estimate_rotation(src, tgt)
-    assert al.n_candidates in (4, 8, 12, 16, 24)
+    assert al.n_candidates in (4, 8, 12, 24)
     assert _angle_deg(al.rotation, R) < 3.0
 
 
@@ -132,6 +132,28 @@ def test_other_candidates_are_scored_when_no_plausible_map_is_good(small_creatur
     al = estimate_rotation(src, tgt, expand_above=-1.0)
     assert al.n_candidates == len(al.scores) == 24
     assert _angle_deg(al.rotation, R) < 3.0
+
+
+def test_alignment_ranks_with_the_methods_own_mask(small_creature):
+    from diffumatch.pipeline import MatchSettings
+    from diffumatch.prior.weights import load_prior
+
+    v, f = _elongated(small_creature)
+    R = Rotation.from_euler("xyz", [50, -120, 25], degrees=True).as_matrix()
+    src, tgt = prepare_shape(v, f, k=60), prepare_shape(v @ R.T, f, k=60)
+    for kind, prior in (("laplacian", None), ("diffmask", load_prior(None, "cpu"))):
+        al = estimate_rotation(src, tgt, settings=MatchSettings(), prior=prior, mask_kind=kind)
+        assert _angle_deg(al.rotation, R) < 3.0, kind
+
+
+def test_alignment_can_be_cancelled(small_creature):
+    import pytest
+
+    from diffumatch.pipeline import Cancelled
+
+    src = prepare_shape(*small_creature, k=60)
+    with pytest.raises(Cancelled):
+        estimate_rotation(src, src, should_cancel=lambda: True)
 
 
 def test_farthest_point_samples_spread_and_repeat(small_creature):

@@ -9,8 +9,8 @@ the source such that ``R @ x_source`` is expressed in the target's frame:
    only the plausible ones (:func:`plausible_rotations`: axes of clearly different
    extent stay in order, so a standing figure's height axis maps to the target's;
    4 or 8 of the 24 for figures and animals, all 24 for a near-isotropic blob);
-2. each candidate gets a cheap map (small random DiffusionNet fed the rotated XYZ,
-   resolvent-masked 30x30 solve, ZoomOut 30->40) and is scored by that map's metric
+2. each candidate gets a cheap map (small random DiffusionNet fed the rotated XYZ, the
+   method's own masked 30x30 solve, ZoomOut 30->40) and is scored by that map's metric
    distortion (:class:`MapDistortion`, biharmonic distances). Only the right
    orientation lets the XYZ features produce a near-isometric map; a 180-degree
    front/back swap gives a map that stays proper (it is consistent with *a* point
@@ -25,7 +25,8 @@ on 19 of the first 40 SCAPE_a pairs (docs/BENCHMARKS.md, alignment table).
 The full mode can afford better maps, :func:`probe_rotation`: a short zero-shot run (the
 real optimiser, ``probe_steps`` steps) per plausible candidate, whose map is scored by the
 same distortion (its relative properness ``L_proper / ||C_raw||^2`` did this before and
-picked a front/back swap on 2 of the first 10 SCAPE_a pairs that the distortion gets right).
+picked a front/back swap on 2 of the first 10 SCAPE_a pairs that the distortion gets right);
+when the cheap maps find no plausible candidate good, the two best others are probed too.
 
 :func:`orientation_score` tells an orientation-preserving map (> 0) from a mirrored
 one (< 0) by the sign of mapped triangle normals against the source's normals. A map
@@ -49,8 +50,10 @@ from .spectral import PreparedShape, biharmonic_embedding, vertex_normals
 
 @dataclass
 class Alignment:
-    """rotation (3, 3): apply to source coordinates; score: residual of the chosen candidate;
-    scores: residual of every initial candidate; refined: whether Procrustes changed it."""
+    """rotation (3, 3): apply to source coordinates; score: the map distortion of the chosen
+    candidate (before the probe's final rigid refit); scores: the distortion of every candidate
+    scored (plausible ones, plus the others when they were scored or probed too);
+    n_candidates: how many that was."""
 
     rotation: np.ndarray
     score: float
@@ -110,17 +113,19 @@ def plausible_rotations(source: PreparedShape, target: PreparedShape, ratio: flo
 def probe_rotation(source: PreparedShape, target: PreparedShape, prior, settings, probe_steps: int = 10,
                    progress=None, should_cancel=None, refine: bool = True, expand_above: float = 0.25,
                    n_extra: int = 2) -> Alignment:
-    """Choose among :func:`plausible_rotations` by short zero-shot runs (see module doc).
+    """Choose the source rotation by short zero-shot runs from the candidates (see module doc).
 
-    Each candidate's probe map (its raw map after ``probe_steps`` steps, ZoomOut 30 -> 60)
-    is scored by its metric distortion (:class:`MapDistortion`); the least distorted wins.
-    If no plausible candidate's cheap map (:func:`estimate_rotation`'s) scores below
-    ``expand_above``, the other principal-axis candidates are ranked by (resolvent) cheap maps too and
-    the best ``n_extra`` of them are probed as well (a wrong candidate's probe map can look
-    near-isometric, 0.19 on FAUST_r 080->086, where the cheap maps say 0.41 against 0.04). The principal-axis candidates are only as good as the axes (pose changes tilt them
-    by 20-30 degrees), so with ``refine`` the winner is corrected by a rigid Procrustes fit
-    through its probe map, unless that fit turns it by more than 45 degrees (then the map
-    is too poor to trust).
+    Each plausible candidate's probe map (its raw map after ``probe_steps`` steps, ZoomOut
+    30 -> 60) is scored by its metric distortion (:class:`MapDistortion`); the least
+    distorted wins. If no plausible candidate's cheap map (resolvent mask, as in
+    :func:`estimate_rotation`) scores below ``expand_above``, the other principal-axis
+    candidates get cheap maps too and the best ``n_extra`` of them are probed as well: a
+    wrong candidate's probe map can look near-isometric (0.19 on FAUST_r 080->086, where
+    the cheap maps say 0.41 against 0.04 for the right candidate, which is not among the
+    plausible ones). The principal-axis candidates are only as good as the axes (pose
+    changes tilt them by 20-30 degrees), so with ``refine`` the winner is corrected by a
+    rigid Procrustes fit through its probe map, unless that fit turns it by more than 45
+    degrees (then the map is too poor to trust).
 
     Args:
         settings: the pipeline's :class:`~diffumatch.pipeline.MatchSettings`; each probe runs
@@ -138,10 +143,10 @@ def probe_rotation(source: PreparedShape, target: PreparedShape, prior, settings
     distortion = MapDistortion(source, target)
     cands = plausible_rotations(source, target)
     if n_extra > 0:  # probe maps of wrong candidates can look near-isometric; cheap ones less so
-        cheap = _CheapScorer(source, target, settings, "resolvent", None, distortion)
-        if min(cheap(R)[0] for R in cands) > expand_above:
-            rest = _other_candidates(source, target, cands)
-            cands = cands + [rest[i] for i in np.argsort([cheap(R)[0] for R in rest])[:n_extra]]
+        cheap = _CheapScorer(source, target, settings, "resolvent", None, distortion, should_cancel)
+        scored = cheap.score_candidates(cands, expand_above)
+        others = sorted(scored[len(cands):], key=lambda c: c[0])
+        cands = cands + [R for _, _, R in others[:n_extra]]
     scores, maps = [], []
     for i, R in enumerate(cands):
         res = optimise_pair(source, target, prior, probe, should_cancel=should_cancel, source_rotation=R)
@@ -227,30 +232,41 @@ class _CheapScorer:
     """``scorer(R) -> (distortion, p2p (n_T,))`` of the cheap map for source rotation R."""
 
     def __init__(self, source, target, settings, mask_kind: str, prior, distortion: MapDistortion,
-                 k_end: int = 40):
+                 should_cancel=None, k_end: int = 40):
         self.source, self.target, self.prior, self.distortion = source, target, prior, distortion
-        # the distilled mask with 32 noisy samples is enough to rank candidates
-        self.settings, self.mask_kind, self.k_end = replace(settings, mask_samples=32), mask_kind, k_end
+        self.mask_kind, self.should_cancel = mask_kind, should_cancel
+        self.k_end = min(k_end, source.evecs.shape[1], target.evecs.shape[1])
+        # a distilled mask from 32 noisy samples is enough to rank candidates
+        self.settings = replace(settings, mask_samples=min(settings.mask_samples, 32))
         # a small network is enough too, and it keeps the forward passes cheap
         self.net = FeatureNetSettings(width=32, blocks=2, out=64, k_eig=64).build(settings.seed)
         self.net = self.net.to(settings.device).eval()
         self.A_t = _coefficients(self.net, target, settings.k_init, None, settings.device)
 
     def __call__(self, R: np.ndarray):
+        if self.should_cancel is not None and self.should_cancel():
+            from .pipeline import Cancelled
+
+            raise Cancelled("matching was cancelled")
         s = self.settings
         A_s = _coefficients(self.net, self.source, s.k_init, R, s.device)
         p2p = _cheap_map(A_s, self.A_t, self.source, self.target, s, self.mask_kind, self.prior, self.k_end)
         return self.distortion(p2p), p2p
 
+    def score_candidates(self, plausible: list, expand_above: float) -> list:
+        """[(distortion, p2p, R)] for the plausible candidates, followed by all the other
+        principal-axis candidates if none of the plausible ones scores below ``expand_above``."""
+        scored = [(*self(R), R) for R in plausible]
+        if min(v for v, _, _ in scored) > expand_above:
+            others = candidate_rotations(self.source, self.target)
+            others = [R for R in others if not any(np.allclose(R, P) for P in plausible)]
+            scored += [(*self(R), R) for R in others]
+        return scored
 
-def _other_candidates(source, target, taken: list) -> list:
-    """The candidates of :func:`candidate_rotations` not in ``taken``."""
-    return [R for R in candidate_rotations(source, target) if not any(np.allclose(R, P) for P in taken)]
 
-
-def estimate_rotation(source: PreparedShape, target: PreparedShape, settings=None, prior=None,
+def estimate_rotation(source: PreparedShape, target: PreparedShape, *, settings=None, prior=None,
                       mask_kind: str = "resolvent", n_refine: int = 3, refine_rounds: int = 2,
-                      expand_above: float = 0.25) -> Alignment:
+                      expand_above: float = 0.25, should_cancel=None) -> Alignment:
     """Choose the source rotation whose cheap map is closest to an isometry (see module doc).
 
     Args:
@@ -260,21 +276,15 @@ def estimate_rotation(source: PreparedShape, target: PreparedShape, settings=Non
         expand_above: if no plausible candidate's map has a distortion below this, the
             other principal-axis candidates are scored too (a pose can reorder a figure's two
             short axes: arms held forward make a body deeper than it is wide).
+        should_cancel: polled before each cheap map (raises ``Cancelled``).
     """
     from .pipeline import MatchSettings
 
     score = _CheapScorer(source, target, settings or MatchSettings(), mask_kind, prior,
-                         MapDistortion(source, target))
-    cands = plausible_rotations(source, target)
-    scored = [(score(R), R) for R in cands]
-    if min(v for (v, _), _ in scored) > expand_above:
-        rest = _other_candidates(source, target, cands)
-        scored += [(score(R), R) for R in rest]
-        cands = cands + rest
-    order = np.argsort([s[0][0] for s in scored])
+                         MapDistortion(source, target), should_cancel)
+    scored = score.score_candidates(plausible_rotations(source, target), expand_above)
     best_score, best_R = np.inf, np.eye(3)
-    for idx in order[:n_refine]:
-        (value, p2p), R = scored[idx]
+    for value, p2p, R in sorted(scored, key=lambda c: c[0])[:n_refine]:
         for _ in range(refine_rounds):  # ICP-like: rigid fit through the candidate's own map
             R_new = procrustes_rotation(source.verts[p2p], target.verts, target.mass)
             value_new, p2p_new = score(R_new)
@@ -283,7 +293,7 @@ def estimate_rotation(source: PreparedShape, target: PreparedShape, settings=Non
             value, p2p, R = value_new, p2p_new, R_new
         if value < best_score:
             best_score, best_R = value, R
-    return Alignment(best_R, best_score, [s[0][0] for s in scored], len(cands))
+    return Alignment(best_R, best_score, [v for v, _, _ in scored], len(scored))
 
 
 def orientation_score(source: PreparedShape, target: PreparedShape, p2p: np.ndarray) -> float:

@@ -189,8 +189,7 @@ def zero_shot(source: PreparedShape, target: PreparedShape, settings: MatchSetti
     """Full DiffuMatch: per-pair optimisation (:mod:`.zeroshot`), then ZoomOut to k_final."""
     from .zeroshot import optimise_pair
 
-    zs = settings.zero_shot
-    zs.seed, zs.device = settings.seed, settings.device
+    zs = replace(settings.zero_shot, seed=settings.seed, device=settings.device)
 
     def step_progress(i, n, losses):
         if progress:
@@ -268,7 +267,8 @@ def match(source: PreparedShape, target: PreparedShape, method: str = "ini-zoomo
                                           should_cancel).rotation
             else:
                 kind = "diffmask" if method == "diffumatch" else method[len("ini-zoomout-"):]
-                rotation = estimate_rotation(source, target, settings, prior, kind).rotation
+                rotation = estimate_rotation(source, target, settings=settings, prior=prior, mask_kind=kind,
+                                             should_cancel=should_cancel).rotation
             t_align = time.perf_counter() - t1
             if progress:
                 progress("align", 0.1)

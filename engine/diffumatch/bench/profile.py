@@ -79,13 +79,14 @@ def _alignment_timings(names, meshes, shapes, settings) -> dict:
 
     from .run import random_rotation
 
-    aligned = replace(settings, align="auto")
+    plain_settings, aligned = replace(settings, align="none"), replace(settings, align="auto")
     plain, auto, align_only = [], [], []
     for i, (a, b) in enumerate(zip(names[:-1], names[1:])):
         v, f = meshes[b]
-        T = prepare_shape(v @ random_rotation(0, i).T, f)  # prepared before the clock starts
+        with tempfile.TemporaryDirectory() as cache:  # prepared before the clock starts
+            T = prepare_shape(v @ random_rotation(0, i).T, f, cache_dir=cache)
         t0 = time.perf_counter()
-        match(shapes[a], T, "ini-zoomout-resolvent", settings)
+        match(shapes[a], T, "ini-zoomout-resolvent", plain_settings)
         plain.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
         corr = match(shapes[a], T, "ini-zoomout-resolvent", aligned)
@@ -103,6 +104,7 @@ def profile_timings(data_dir: str, n_shapes: int = 5, docs: str | None = "docs",
     ``full_pairs`` > 0 also times the full mode (zero-shot optimisation) on that many pairs.
     """
     settings = settings or MatchSettings()
+    git_rev = git_revision(os.path.dirname(os.path.abspath(__file__)))  # the code that runs
     ds = Dataset.from_folder(data_dir)
     _, pairs = make_pairs(ds)
     names = []
@@ -148,7 +150,7 @@ def profile_timings(data_dir: str, n_shapes: int = 5, docs: str | None = "docs",
 
         rows.update(_full_mode_timings(names, shapes, settings, load_prior(settings.prior_path), full_pairs))
     result = {"dataset": ds.name, "machine": machine_description(), "date": today(),
-              "git_rev": git_revision(os.path.dirname(os.path.abspath(__file__))), "peak_rss_mb": peak_rss_mb(),
+              "git_rev": git_rev, "peak_rss_mb": peak_rss_mb(),
               "timings": {k: {"median": statistics.median(v), "max": max(v), "n": len(v)} for k, v in rows.items()}}
     command = "diffumatch " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     for k, v in result["timings"].items():
