@@ -265,7 +265,7 @@ class _CheapScorer:
 
 
 def estimate_rotation(source: PreparedShape, target: PreparedShape, *, settings=None, prior=None,
-                      mask_kind: str = "resolvent", n_refine: int = 3, refine_rounds: int = 2,
+                      mask_kind: str = "resolvent", n_refine: int = 2, refine_rounds: int = 1,
                       expand_above: float = 0.25, should_cancel=None) -> Alignment:
     """Choose the source rotation whose cheap map is closest to an isometry (see module doc).
 
