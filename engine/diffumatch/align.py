@@ -16,8 +16,9 @@ the source such that ``R @ x_source`` is expressed in the target's frame:
    front/back swap gives a map that stays proper (it is consistent with *a* point
    map) but crosses the body. If no plausible candidate scores well, the other
    principal-axis candidates are scored too;
-3. the best candidates are refined by a rigid Procrustes fit through their map
-   (ICP-like, a few rounds, kept while the distortion drops) and the least distorted wins.
+3. the best two candidates are refined by a rigid Procrustes fit through their map
+   (ICP-like; ``refine_rounds`` fits, kept while the distortion drops) and the least
+   distorted wins.
 
 The properness residual ``||C_raw - C_proper||^2 / ||C_raw||^2`` scored the candidates
 before; on articulated pairs it stays near 1 for every candidate and picked a wrong one
