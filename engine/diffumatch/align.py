@@ -245,10 +245,9 @@ class _CheapScorer:
         self.A_t = _coefficients(self.net, target, settings.k_init, None, settings.device)
 
     def __call__(self, R: np.ndarray):
-        if self.should_cancel is not None and self.should_cancel():
-            from .pipeline import Cancelled
+        from .pipeline import check_cancel
 
-            raise Cancelled("matching was cancelled")
+        check_cancel(self.should_cancel)
         s = self.settings
         A_s = _coefficients(self.net, self.source, s.k_init, R, s.device)
         p2p = _cheap_map(A_s, self.A_t, self.source, self.target, s, self.mask_kind, self.prior, self.k_end)

@@ -95,7 +95,8 @@ def _descriptors(shape: PreparedShape, net, device, rotation=None) -> torch.Tens
         return net(xyz_features(shape, device, rotation), shape.torch_ops(device))
 
 
-def _check_cancel(should_cancel):
+def check_cancel(should_cancel) -> None:
+    """Raise :class:`Cancelled` if ``should_cancel`` (optional callable) returns True."""
     if should_cancel is not None and should_cancel():
         raise Cancelled("matching was cancelled")
 
@@ -159,20 +160,20 @@ def ini_zoomout(source: PreparedShape, target: PreparedShape, mask_kind: str, se
     t0 = time.perf_counter()
     A_s, A_t = descriptor_coefficients(source, target, s, source_rotation)
     timings["descriptors"] = time.perf_counter() - t0
-    _check_cancel(should_cancel)
+    check_cancel(should_cancel)
     if progress:
         progress("descriptors", 0.2)
 
     t0 = time.perf_counter()
     C_init = initial_map(mask_kind, A_s, A_t, source, target, s, prior)
     timings["solve"] = time.perf_counter() - t0
-    _check_cancel(should_cancel)
+    check_cancel(should_cancel)
 
     t0 = time.perf_counter()
     ops_s, ops_t = source.torch_ops(dev), target.torch_ops(dev)
 
     def zo_progress(i, n):
-        _check_cancel(should_cancel)
+        check_cancel(should_cancel)
         if progress:
             progress("zoomout", 0.2 + 0.8 * i / n)
 
@@ -200,7 +201,7 @@ def zero_shot(source: PreparedShape, target: PreparedShape, settings: MatchSetti
     t0 = time.perf_counter()
 
     def zo_progress(i, n):
-        _check_cancel(should_cancel)
+        check_cancel(should_cancel)
         if progress:
             progress("zoomout", 0.9 + 0.1 * i / n)
 

@@ -28,7 +28,7 @@ from typing import Callable
 import numpy as np
 
 from ..mesh import CleanMesh, clean_mesh, mean_edge_length
-from ..pipeline import Cancelled, Correspondence, MatchSettings, match
+from ..pipeline import Correspondence, MatchSettings, check_cancel, match
 from ..spectral import PreparedShape, prepare_shape
 from .precise import PreciseMap, from_vertex_map, precise_map, project_to_surface
 
@@ -186,24 +186,20 @@ def match_large(source_verts, source_faces, target_verts, target_faces, method: 
         if progress is not None:
             progress(stage, frac)
 
-    def check():
-        if should_cancel is not None and should_cancel():
-            raise Cancelled("matching was cancelled")
-
     t0 = time.perf_counter()
     report("proxies", 0.0)
     full_s, prox_s, dec_s = _proxy(source_verts, source_faces, budget, "source", cache_dir)
-    check()
+    check_cancel(should_cancel)
     full_t, prox_t, dec_t = _proxy(target_verts, target_faces, budget, "target", cache_dir)
     timings["proxies"] = time.perf_counter() - t0
-    check()
+    check_cancel(should_cancel)
     report("match", 0.3)
 
     t0 = time.perf_counter()
     corr = match(prox_s, prox_t, method, settings, progress=lambda s, f: report(s, 0.3 + 0.5 * f),
                  should_cancel=should_cancel)
     timings["match"] = time.perf_counter() - t0
-    check()
+    check_cancel(should_cancel)
 
     t0 = time.perf_counter()
     if corr.fmap.size:
@@ -211,7 +207,7 @@ def match_large(source_verts, source_faces, target_verts, target_faces, method: 
     else:  # methods without a functional map: their vertex map
         proxy_pm = from_vertex_map(corr.p2p, prox_s.faces, prox_s.n_verts)
     timings["precise"] = time.perf_counter() - t0
-    check()
+    check_cancel(should_cancel)
     report("lift", 0.85)
 
     t0 = time.perf_counter()
