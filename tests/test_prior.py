@@ -83,7 +83,8 @@ def test_few_training_steps_lower_the_loss(tmp_path):
     from diffumatch.prior.train import TrainConfig, heldout_loss, train
 
     maps = _diag_maps(512)
-    cfg = TrainConfig(steps=150, batch=64, lr=1e-3, warmup=10, log_every=10, checkpoint_every=100, dit=TINY)
+    cfg = TrainConfig(steps=150, batch=64, lr=1e-3, warmup=10, log_every=10, checkpoint_every=100, dit=TINY,
+                      precond="edm")
     fresh = build_model(TINY, "edm")
     before = heldout_loss(fresh, maps[:64], "edm")
     result = train(maps, str(tmp_path), cfg, progress=False)
@@ -94,6 +95,21 @@ def test_few_training_steps_lower_the_loss(tmp_path):
     # resuming a finished run is a no-op that keeps the step count
     again = train(maps, str(tmp_path), cfg, progress=False)
     assert again["stats"]["steps"] == 150
+
+
+def test_train_prior_cli_records_the_run(tmp_path):
+    from diffumatch.cli import main
+    from diffumatch.prior.data import atomic_save_npz, dataset_stats
+
+    data = str(tmp_path / "maps.npz")
+    atomic_save_npz(data, maps=_diag_maps(64), stat_source=np.asarray("synthetic"), stat_n_maps=np.asarray(64))
+    assert dataset_stats(data) == {"source": "synthetic", "n_maps": 64}
+    args = ["train-prior", "--data", data, "--out", str(tmp_path / "run"), "--steps", "3", "--batch", "8",
+            "--warmup", "1", "--width", "16", "--depth", "1", "--heads", "2", "--docs", str(tmp_path / "docs"),
+            "--tag", "tiny", "-q"]
+    assert main(args) == 0
+    table = (tmp_path / "docs" / "BENCHMARKS.md").read_text()
+    assert "<!-- bench:prior-training:start -->" in table and "| synthetic@tiny | 64 | ? |" in table
 
 
 def test_weights_roundtrip_without_pickle(tmp_path):
@@ -142,6 +158,36 @@ def test_anny_generator_is_registered():
     assert people.shape == (2, len(gen.keep), 3) and len(gen.keep) == 13348
     assert not np.allclose(people[0], people[1])
     assert gen.faces.max() == len(gen.keep) - 1
+
+
+def test_anny_generator_respects_phenotype_ranges_and_pose_scale():
+    pytest.importorskip("anny", reason="the optional 'anny' package (engine[prior]) is not installed")
+    from diffumatch.prior.data import ANNY_PHENOTYPE_RANGES, AnnyGenerator
+
+    still = AnnyGenerator(seed=1, phenotype_ranges={k: (0.5, 0.5) for k in ("gender", *ANNY_PHENOTYPE_RANGES)},
+                          pose_scale=0.0)
+    a, b = still.sample(2)
+    assert np.allclose(a, b, atol=1e-5) and np.allclose(a, still.template(), atol=1e-5)
+    posed = AnnyGenerator(seed=1, pose_scale=1.0)
+    assert posed.max_deg.max() > 0 and np.allclose(AnnyGenerator(seed=1).max_deg, 1.5 * posed.max_deg)
+
+
+def test_gaussian_prior_is_the_closed_form_posterior_mean(tmp_path):
+    from diffumatch.prior.data import atomic_save_npz
+    from diffumatch.prior.gaussian import GaussianMapPrior
+    from diffumatch.prior.weights import load_prior
+
+    rng = np.random.default_rng(0)
+    maps = np.abs(np.eye(30) + 0.1 * rng.standard_normal((200, 30, 30))).astype(np.float32)
+    atomic_save_npz(str(tmp_path / "maps.npz"), maps=maps)
+    prior = load_prior(str(tmp_path / "maps.npz"))
+    assert isinstance(prior, GaussianMapPrior)
+    x = torch.rand(3, 1, 30, 30)
+    assert torch.allclose(prior(x, 1e-4), x, atol=1e-4)           # no noise: the observation
+    assert torch.allclose(prior(x, 1e4), prior.mu.expand_as(x), atol=1e-4)  # all noise: the mean
+    w = distill_mask(prior, torch.as_tensor(maps[0]), generator=torch.Generator().manual_seed(0))
+    assert w.shape == (30, 30) and torch.isfinite(w).all() and (w >= 0).all()
+    assert w.diagonal().mean() < w.mean()  # the prior expects a large diagonal: penalised least
 
 
 SHIPPED = os.path.join(os.path.dirname(__file__), "..", "engine", "diffumatch", "prior", "weights")

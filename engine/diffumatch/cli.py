@@ -148,8 +148,17 @@ def cmd_profile(args) -> int:
 def cmd_prior_data(args) -> int:
     from .prior.data import build_dataset
 
+    ranges = {}
+    for item in args.phenotype or []:
+        name, _, span = item.partition("=")
+        lo, _, hi = span.partition(":")
+        try:
+            ranges[name] = (float(lo), float(hi or lo))
+        except ValueError:
+            raise SystemExit(f"--phenotype wants NAME=LO:HI (e.g. age=0.45:0.95), got '{item}'")
     stats = build_dataset(args.source, args.out, n_shapes=args.shapes, n_maps=args.maps, k=args.k,
-                          seed=args.seed, data_root=args.data_root, progress=not args.quiet)
+                          seed=args.seed, data_root=args.data_root, progress=not args.quiet,
+                          phenotype_ranges=ranges, pose_scale=args.pose_scale)
     print(f"wrote {args.out}: {stats['n_maps']} maps of {stats['k']}x{stats['k']} from {stats['n_shapes']} "
           f"{stats['source']} shapes ({stats['n_vertices']} vertices) in {stats['seconds']:.0f} s")
     return 0
@@ -169,8 +178,15 @@ def cmd_train_prior(args) -> int:
     st = result["stats"]
     print(f"trained {st['n_parameters']} parameters for {st['steps']} steps in {st['seconds']:.0f} s: "
           f"final loss {st['final_train_loss']:.4f}, held-out {st['heldout_loss']:.4f}")
+    command = "diffumatch " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    if args.docs:  # resuming a finished run trains nothing and still records it
+        from .bench.report import append_prior_training_row
+        from .prior.data import dataset_stats
+
+        data_stats = dataset_stats(args.data)
+        label = data_stats.get("source", "?") + (f"@{args.tag}" if args.tag else "")
+        append_prior_training_row(os.path.join(args.docs, "BENCHMARKS.md"), data_stats, st, label, command)
     if args.export:
-        command = "diffumatch " + " ".join(shlex.quote(a) for a in sys.argv[1:])
         sha = save_weights(result["ema"], args.export, cfg.precond, extra={"train_stats": st})
         write_model_card(args.export, st, data_path=args.data, command=command, sha256=sha)
         print(f"exported EMA weights to {args.export} (sha256 {sha})")
@@ -225,7 +241,7 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--cache", default=None, help="cache folder (default $DIFFUMATCH_CACHE or ~/.cache/diffumatch)")
         sp.add_argument("--zoomout-step", type=int, default=None, help="ZoomOut basis increment")
         sp.add_argument("--lam", type=float, default=None, help="mask weight lambda (overrides the method default)")
-        sp.add_argument("--prior", default=None, help="denoiser weights (.safetensors) for fast/full modes")
+        sp.add_argument("--prior", default=None, help="denoiser weights (.safetensors) for fast/full modes; a prior-data .npz gives the diagnostic per-entry Gaussian prior fitted to its maps")
         sp.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
         sp.add_argument("--mask-estimator", default=None, choices=list(ESTIMATORS),
                         help="how the distilled M^2 becomes mask weights (fast/full modes)")
@@ -283,23 +299,29 @@ def build_parser() -> argparse.ArgumentParser:
     pd.add_argument("--k", type=int, default=30)
     pd.add_argument("--seed", type=int, default=0)
     pd.add_argument("--data-root", default=None, help="shared data folder (faust-registrations)")
+    pd.add_argument("--phenotype", action="append", metavar="NAME=LO:HI",
+                    help="anny: sample this phenotype parameter in [LO, HI] (repeatable; default: adults, moderate build)")
+    pd.add_argument("--pose-scale", type=float, default=None, help="anny: multiply the joint-angle limits (default 1.5)")
     pd.add_argument("-q", "--quiet", action="store_true")
     pd.set_defaults(func=cmd_prior_data)
 
     tp = sub.add_parser("train-prior", help="train the |C| denoiser (EMA, checkpoints, loss log)")
     tp.add_argument("--data", required=True, help=".npz from prior-data")
     tp.add_argument("--out", required=True, help="run folder (checkpoint.pt, loss.csv); resumes if present")
-    tp.add_argument("--steps", type=int, default=20000)
-    tp.add_argument("--batch", type=int, default=256)
-    tp.add_argument("--lr", type=float, default=3e-4)
-    tp.add_argument("--warmup", type=int, default=500)
-    tp.add_argument("--precond", default="edm", choices=["edm", "vp"])
-    tp.add_argument("--width", type=int, default=96)
+    # defaults: the shipped prior's recipe (engine/diffumatch/prior/weights/prior_anny.md)
+    tp.add_argument("--steps", type=int, default=4000)
+    tp.add_argument("--batch", type=int, default=128)
+    tp.add_argument("--lr", type=float, default=1e-3)
+    tp.add_argument("--warmup", type=int, default=200)
+    tp.add_argument("--precond", default="vp", choices=["edm", "vp"])
+    tp.add_argument("--width", type=int, default=32)
     tp.add_argument("--depth", type=int, default=4)
     tp.add_argument("--heads", type=int, default=4)
     tp.add_argument("--seed", type=int, default=0)
     tp.add_argument("--device", default="cpu")
     tp.add_argument("--export", default=None, help="write EMA weights (.safetensors) + model card here")
+    tp.add_argument("--docs", default=None, help="append the run to DOCS/BENCHMARKS.md's prior-training table")
+    tp.add_argument("--tag", default=None, help="label of the data variant in that table (source@TAG)")
     tp.add_argument("-q", "--quiet", action="store_true")
     tp.set_defaults(func=cmd_train_prior)
 

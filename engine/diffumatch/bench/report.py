@@ -142,6 +142,20 @@ def append_mirror_row(md_path: str, summary: dict, command: str) -> None:
         summary["date"], summary["git_rev"], f"`{command}`"])
 
 
+PRIOR_TRAINING_TABLE = ("prior-training", "Prior training runs (issue 3)",
+                        ["data", "maps", "shapes", "data s", "params", "steps", "train s", "final loss",
+                         "held-out loss", "date", "machine", "command"])
+
+
+def append_prior_training_row(md_path: str, data_stats: dict, train_stats: dict, label: str, command: str) -> None:
+    """One row of the prior-training table (``train-prior --docs``): the data set's and the run's statistics."""
+    append_row(md_path, PRIOR_TRAINING_TABLE, [
+        label, data_stats.get("n_maps", "?"), data_stats.get("n_shapes", "?"),
+        f"{float(data_stats.get('seconds', float('nan'))):.0f}", train_stats["n_parameters"], train_stats["steps"],
+        f"{train_stats['seconds']:.0f}", f"{train_stats['final_train_loss']:.4f}",
+        f"{train_stats['heldout_loss']:.4f}", today(), machine_description(), f"`{command}`"])
+
+
 def write_json(path: str, obj) -> None:
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     with open(path, "w") as fh:

@@ -34,10 +34,14 @@ ANNY_JOINT_LIMITS = [
 ]
 
 
-# phenotype parameters are sampled uniformly in these ranges ([0, 1] when absent). The shipped
-# prior uses the full ranges; adults only ({"age": (0.45, 0.95)}: MakeHuman age 0.5 is 25 years)
-# measured no better in fast mode (docs/BENCHMARKS.md, tag anny-adults-prior).
-ANNY_PHENOTYPE_RANGES: dict = {}
+# phenotype parameters are sampled uniformly in these ranges ([0, 1] when absent): adults
+# (MakeHuman age 0.5 is 25 years) of moderate build, both genders. The full ranges (children,
+# extreme weights and proportions) put the maps' statistics far from real scans': a per-entry
+# Gaussian fitted to them gives 4.42 on the FAUST dev pairs in fast mode, these ranges with
+# poses at 1.5x the joint limits 2.00 (docs/BENCHMARKS.md, "Prior training data").
+ANNY_PHENOTYPE_RANGES: dict = {"age": (0.45, 0.95), "muscle": (0.3, 0.7), "weight": (0.3, 0.7),
+                               "height": (0.3, 0.7), "proportions": (0.3, 0.7)}
+ANNY_POSE_SCALE = 1.5  # multiplies ANNY_JOINT_LIMITS
 
 
 def largest_component(verts: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -75,7 +79,7 @@ def random_rotations(n: int, max_deg: np.ndarray, rng: np.random.Generator) -> n
 class AnnyGenerator:
     """Random people from the `anny` model (needs ``pip install anny``)."""
 
-    def __init__(self, seed: int = 0, phenotype_ranges: dict | None = None):
+    def __init__(self, seed: int = 0, phenotype_ranges: dict | None = None, pose_scale: float | None = None):
         try:
             import anny
             import torch
@@ -86,11 +90,12 @@ class AnnyGenerator:
         self.rng = np.random.default_rng(seed)
         self.phenotype_ranges = ANNY_PHENOTYPE_RANGES if phenotype_ranges is None else phenotype_ranges
         labels = list(self.model.bone_labels)
+        self.pose_scale = ANNY_POSE_SCALE if pose_scale is None else pose_scale
         self.max_deg = np.zeros(len(labels))
         for j, name in enumerate(labels):
             for pat, deg in ANNY_JOINT_LIMITS:
                 if re.search(pat, name):
-                    self.max_deg[j] = deg
+                    self.max_deg[j] = deg * self.pose_scale
                     break
         faces = self.model.faces.cpu().numpy().astype(np.int64)
         rest = self._run(np.eye(4)[None].repeat(len(labels), 0)[None], {k: 0.5 for k in self.model.phenotype_labels})
@@ -134,8 +139,12 @@ def gt_abs_fmap(evecs_src, evecs_tgt, mass_tgt) -> np.ndarray:
 
 
 def build_dataset(source: str, out_path: str, n_shapes: int = 400, n_maps: int = 40000, k: int = 30,
-                  seed: int = 0, data_root: str | None = None, progress: bool = True) -> dict:
+                  seed: int = 0, data_root: str | None = None, progress: bool = True,
+                  phenotype_ranges: dict | None = None, pose_scale: float | None = None) -> dict:
     """Generate shapes, their bases and |C| maps; save ``maps`` (N, k, k) float32 to ``out_path``.
+
+    ``phenotype_ranges`` / ``pose_scale`` (anny only): override :data:`ANNY_PHENOTYPE_RANGES`
+    (merged into it, name -> (lo, hi)) and :data:`ANNY_POSE_SCALE`.
 
     Returns a dict of statistics (counts, seconds) also stored in the file.
     """
@@ -144,7 +153,7 @@ def build_dataset(source: str, out_path: str, n_shapes: int = 400, n_maps: int =
     t0 = time.perf_counter()
     rng = np.random.default_rng(seed)
     if source == "anny":
-        gen = AnnyGenerator(seed)
+        gen = AnnyGenerator(seed, {**ANNY_PHENOTYPE_RANGES, **(phenotype_ranges or {})}, pose_scale)
         faces = gen.faces
         template = gen.template()
 
@@ -189,10 +198,17 @@ def build_dataset(source: str, out_path: str, n_shapes: int = 400, n_maps: int =
     maps = np.stack(maps)
     stats = {"source": source, "n_shapes": len(bases), "n_maps": int(len(maps)), "k": k, "seed": seed,
              "phenotype_ranges": json.dumps(gen.phenotype_ranges) if source == "anny" else "",
+             "pose_scale": gen.pose_scale if source == "anny" else 0.0,
              "n_vertices": int(len(template)), "seconds": time.perf_counter() - t0,
              "seconds_bases": t_basis}
     atomic_save_npz(out_path, maps=maps, **{f"stat_{key}": np.asarray(v) for key, v in stats.items()})
     return stats
+
+
+def dataset_stats(path: str) -> dict:
+    """The statistics :func:`build_dataset` stored beside the maps (source, counts, seconds...)."""
+    with np.load(path, allow_pickle=False) as d:
+        return {key[5:]: d[key].item() for key in d.files if key.startswith("stat_")}
 
 
 def load_dataset(path: str) -> np.ndarray:

@@ -39,6 +39,8 @@ def sha256_of(path: str) -> str:
 def load_prior(path: str | None = None, device: str = "cpu"):
     """The preconditioned denoiser ``D(x, sigma)`` from a safetensors file (default: the shipped one).
 
+    A ``.npz`` of training maps (from ``prior-data``) gives the diagnostic
+    :class:`~diffumatch.prior.gaussian.GaussianMapPrior` fitted to them instead.
     Raises FileNotFoundError with a clear message when the file is missing.
     """
     from safetensors import safe_open
@@ -46,6 +48,11 @@ def load_prior(path: str | None = None, device: str = "cpu"):
     path = path or DEFAULT_WEIGHTS
     if not os.path.exists(path):
         raise FileNotFoundError(f"prior weights not found: {path} (train them with 'diffumatch train-prior')")
+    if path.endswith(".npz"):
+        from .data import load_dataset
+        from .gaussian import GaussianMapPrior
+
+        return GaussianMapPrior.from_maps(load_dataset(path)).to(device)
     with safe_open(path, framework="pt", device="cpu") as fh:
         meta = fh.metadata() or {}
         state = {k: fh.get_tensor(k) for k in fh.keys()}
