@@ -20,7 +20,7 @@ class DiTConfig:
 
     size: int = 30          # map is size x size
     patch: int = 5          # patch side -> (size/patch)^2 tokens
-    width: int = 96         # token dimension
+    width: int = 32         # token dimension (the shipped prior; the size ablation is in BENCHMARKS.md)
     depth: int = 4          # transformer blocks
     heads: int = 4
     mlp_ratio: float = 4.0

@@ -17,13 +17,13 @@ from .precond import build_model, loss_fn
 
 @dataclass
 class TrainConfig:
-    steps: int = 20000
-    batch: int = 256
-    lr: float = 3e-4
-    warmup: int = 500
+    steps: int = 4000     # the shipped prior's recipe (its model card)
+    batch: int = 128
+    lr: float = 1e-3
+    warmup: int = 200
     weight_decay: float = 0.0
     ema_decay: float = 0.999
-    precond: str = "edm"
+    precond: str = "vp"   # VP beats EDM by far on distilled masks (docs/BENCHMARKS.md, prior choices)
     seed: int = 0
     val_fraction: float = 0.05
     log_every: int = 100
