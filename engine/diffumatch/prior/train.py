@@ -98,7 +98,7 @@ def train(maps: np.ndarray, out_dir: str, cfg: TrainConfig, progress: bool = Tru
         # EMA warm-up: short effective horizon early on, cfg.ema_decay later
         _ema_update(ema, model, min(cfg.ema_decay, (1 + step) / (10 + step)))
         step += 1
-        running += float(loss)
+        running += float(loss.detach())
         n_run += 1
         bar.update(1)
         if step % cfg.log_every == 0 or step == cfg.steps:
