@@ -231,6 +231,9 @@ def cmd_demo_meshes(args) -> int:
 def build_parser() -> argparse.ArgumentParser:
     from .distill import ESTIMATORS
     from .pipeline import METHODS, MODE_ALIASES
+    from .prior.denoiser import DiTConfig
+    from .prior.precond import PRECONDS
+    from .prior.train import TrainConfig
 
     p = argparse.ArgumentParser(prog="diffumatch", description="Zero-shot dense shape correspondence.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -308,16 +311,17 @@ def build_parser() -> argparse.ArgumentParser:
     tp = sub.add_parser("train-prior", help="train the |C| denoiser (EMA, checkpoints, loss log)")
     tp.add_argument("--data", required=True, help=".npz from prior-data")
     tp.add_argument("--out", required=True, help="run folder (checkpoint.pt, loss.csv); resumes if present")
-    # defaults: the shipped prior's recipe (engine/diffumatch/prior/weights/prior_anny.md)
-    tp.add_argument("--steps", type=int, default=4000)
-    tp.add_argument("--batch", type=int, default=128)
-    tp.add_argument("--lr", type=float, default=1e-3)
-    tp.add_argument("--warmup", type=int, default=200)
-    tp.add_argument("--precond", default="vp", choices=["edm", "vp"])
-    tp.add_argument("--width", type=int, default=32)
-    tp.add_argument("--depth", type=int, default=4)
-    tp.add_argument("--heads", type=int, default=4)
-    tp.add_argument("--seed", type=int, default=0)
+    # defaults: TrainConfig's and DiTConfig's, the shipped prior's recipe (its model card)
+    train_cfg, dit_cfg = TrainConfig(), DiTConfig()
+    tp.add_argument("--steps", type=int, default=train_cfg.steps)
+    tp.add_argument("--batch", type=int, default=train_cfg.batch)
+    tp.add_argument("--lr", type=float, default=train_cfg.lr)
+    tp.add_argument("--warmup", type=int, default=train_cfg.warmup)
+    tp.add_argument("--precond", default=train_cfg.precond, choices=list(PRECONDS))
+    tp.add_argument("--width", type=int, default=dit_cfg.width)
+    tp.add_argument("--depth", type=int, default=dit_cfg.depth)
+    tp.add_argument("--heads", type=int, default=dit_cfg.heads)
+    tp.add_argument("--seed", type=int, default=train_cfg.seed)
     tp.add_argument("--device", default="cpu")
     tp.add_argument("--export", default=None, help="write EMA weights (.safetensors) + model card here")
     tp.add_argument("--docs", default=None, help="append the run to DOCS/BENCHMARKS.md's prior-training table")

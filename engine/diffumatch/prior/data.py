@@ -38,7 +38,7 @@ ANNY_JOINT_LIMITS = [
 # (MakeHuman age 0.5 is 25 years) of moderate build, both genders. The full ranges (children,
 # extreme weights and proportions) put the maps' statistics far from real scans': a per-entry
 # Gaussian fitted to them gives 4.42 on the FAUST dev pairs in fast mode, these ranges with
-# poses at 1.5x the joint limits 2.00 (docs/BENCHMARKS.md, "Prior training data").
+# poses at 1.5x the joint limits 2.15 (docs/BENCHMARKS.md, "The learned prior").
 ANNY_PHENOTYPE_RANGES: dict = {"age": (0.45, 0.95), "muscle": (0.3, 0.7), "weight": (0.3, 0.7),
                                "height": (0.3, 0.7), "proportions": (0.3, 0.7)}
 ANNY_POSE_SCALE = 1.5  # multiplies ANNY_JOINT_LIMITS

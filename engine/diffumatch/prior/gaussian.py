@@ -6,7 +6,7 @@ Its denoiser is Tweedie's posterior mean in closed form,
 
 so distilling a mask from it needs no training. It measures how well a training set's
 first two moments suit a test distribution (e.g. the anny generator's phenotype ranges,
-docs/BENCHMARKS.md "Prior training data") in minutes instead of a training run. It is
+docs/BENCHMARKS.md "The learned prior") in minutes instead of a training run. It is
 not the method's prior: the shipped denoiser is the DiT (denoiser.py).
 """
 from __future__ import annotations

@@ -23,7 +23,7 @@ class TrainConfig:
     warmup: int = 200
     weight_decay: float = 0.0
     ema_decay: float = 0.999
-    precond: str = "vp"   # VP beats EDM by far on distilled masks (docs/BENCHMARKS.md, prior choices)
+    precond: str = "vp"   # VP beats EDM by far on distilled masks (docs/BENCHMARKS.md, "The learned prior")
     seed: int = 0
     val_fraction: float = 0.05
     log_every: int = 100
