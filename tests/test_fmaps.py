@@ -68,3 +68,29 @@ def test_p2p_fmap_roundtrip_identity(small_creature, tmp_path):
 def test_zoomout_schedule():
     assert fmaps.zoomout_schedule(30, 150, 1)[:2] == [31, 32] and fmaps.zoomout_schedule(30, 150, 1)[-1] == 150
     assert fmaps.zoomout_schedule(30, 150, 50) == [80, 130, 150]
+
+
+def test_sampled_zoomout_recovers_a_vertex_permutation(creature, tmp_path):
+    # the sampled variant fits C on 400 of the 2562 target vertices; the final point map
+    # uses all of them and must still be the exact ground truth
+    v, f = creature
+    vp, fp, perm = permuted(v, f)
+    src = prepare_shape(v, f, k=60, cache_dir=str(tmp_path))
+    tgt = prepare_shape(vp, fp, k=60, cache_dir=str(tmp_path))
+    ops_s, ops_t = src.torch_ops(dtype=torch.float64), tgt.torch_ops(dtype=torch.float64)
+    gt = torch.as_tensor(perm)
+    C_gt = fmaps.p2p_to_fmap(gt, ops_s["evecs"][:, :20], ops_t["evecs"][:, :20], ops_t["mass"])
+    noisy = C_gt + 0.05 * torch.randn(C_gt.shape, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    idx, w = tgt.quadrature_samples(400)
+    C, p2p = fmaps.zoomout(noisy, ops_s["evecs"], ops_t["evecs"], ops_t["mass"], 60, step=2,
+                           samples=(torch.as_tensor(idx), torch.as_tensor(w)))
+    assert torch.equal(p2p, gt)
+    assert torch.allclose(C.abs().diagonal(), torch.ones(60, dtype=torch.float64), atol=1e-6)
+
+
+def test_quadrature_samples_cover_the_area(small_creature, tmp_path):
+    s = prepare_shape(*small_creature, k=30, cache_dir=str(tmp_path))
+    idx, w = s.quadrature_samples(100)
+    assert idx.shape == (100,) and len(set(idx.tolist())) == 100
+    assert (w > 0).all() and abs(w.sum() - s.area) < 1e-9 * s.area
+    assert s.quadrature_samples(100)[0] is idx  # memoised

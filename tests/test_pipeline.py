@@ -12,12 +12,13 @@ from diffumatch.bench.geodesic import geodesic_errors, geodesic_table
 from diffumatch.mesh import save_off
 
 
-@pytest.mark.parametrize("method", ["ini-zoomout-resolvent", "ini-zoomout-laplacian"])
-def test_axiomatic_pipeline_recovers_permutation(creature, method):
+@pytest.mark.parametrize("method,zoomout_samples", [("ini-zoomout-resolvent", 0), ("ini-zoomout-laplacian", 0),
+                                                    ("ini-zoomout-resolvent", 500)])
+def test_axiomatic_pipeline_recovers_permutation(creature, method, zoomout_samples):
     v, f = creature
     vp, fp, perm = permuted(v, f, seed=1)
     src, tgt = prepare_shape(v, f), prepare_shape(vp, fp)
-    corr = match(src, tgt, method, MatchSettings(k_final=60, zoomout_step=2))
+    corr = match(src, tgt, method, MatchSettings(k_final=60, zoomout_step=2, zoomout_samples=zoomout_samples))
     assert corr.p2p.dtype == np.int64 and corr.p2p.shape == (len(vp),)
     assert (corr.p2p == perm).mean() > 0.99
     assert corr.fmap.shape == (60, 60) and corr.fmap_init.shape == (30, 30)

@@ -182,11 +182,10 @@ def _cheap_map(A_s, A_t, source, target, settings, mask_kind: str, prior, k_end:
     """(n_T,) target -> source point map of one candidate's descriptor coefficients: the
     method's own masked solve (:func:`~diffumatch.pipeline.initial_map`) refined by ZoomOut
     k_init -> k_end, i.e. the fast mode in miniature."""
-    from .pipeline import initial_map
+    from .pipeline import initial_map, refine_map
 
     C = initial_map(mask_kind, A_s, A_t, source, target, settings, prior)
-    ops_s, ops_t = source.torch_ops(settings.device), target.torch_ops(settings.device)
-    _, p2p = fmaps.zoomout(C, ops_s["evecs"][:, :k_end], ops_t["evecs"][:, :k_end], ops_t["mass"], k_end, step=5)
+    _, p2p = refine_map(C, source, target, settings, k_end=k_end)
     return p2p.cpu().numpy()
 
 
@@ -375,12 +374,13 @@ def unmirror(source: PreparedShape, target: PreparedShape, p2p: np.ndarray, sett
         sigma = symmetry_map(source, settings, should_cancel)
     if sigma is None:
         return None
+    from .pipeline import refine_map
+
     dev, k0 = settings.device, settings.k_init
     ops_s, ops_t = source.torch_ops(dev), target.torch_ops(dev)
     C0 = fmaps.p2p_to_fmap(torch.as_tensor(sigma[p2p], device=dev), ops_s["evecs"][:, :k0],
                            ops_t["evecs"][:, :k0], ops_t["mass"])
-    C, new = fmaps.zoomout(C0, ops_s["evecs"], ops_t["evecs"], ops_t["mass"], settings.k_final,
-                           settings.zoomout_step)
+    C, new = refine_map(C0, source, target, settings)
     new = new.cpu().numpy().astype(np.int64)
     score = orientation_score(source, target, new)
     if score <= -MIRROR_THRESHOLD:

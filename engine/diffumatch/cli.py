@@ -17,6 +17,8 @@ def _settings(args):
     s = MatchSettings(seed=args.seed, device=args.device)
     if getattr(args, "zoomout_step", None):
         s.zoomout_step = args.zoomout_step
+    if getattr(args, "zoomout_samples", None) is not None:
+        s.zoomout_samples = args.zoomout_samples
     if getattr(args, "lam", None) is not None:
         s.lam_laplacian = s.lam_resolvent = s.lam_diffmask = args.lam
     if getattr(args, "prior", None):
@@ -243,6 +245,8 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
         sp.add_argument("--cache", default=None, help="cache folder (default $DIFFUMATCH_CACHE or ~/.cache/diffumatch)")
         sp.add_argument("--zoomout-step", type=int, default=None, help="ZoomOut basis increment")
+        sp.add_argument("--zoomout-samples", type=int, default=None,
+                        help="target vertices sampled for the intermediate ZoomOut point maps (0: all vertices)")
         sp.add_argument("--lam", type=float, default=None, help="mask weight lambda (overrides the method default)")
         sp.add_argument("--prior", default=None, help="denoiser weights (.safetensors) for fast/full modes; a prior-data .npz gives the diagnostic per-entry Gaussian prior fitted to its maps")
         sp.add_argument("-q", "--quiet", action="store_true", help="no progress bar")

@@ -151,8 +151,8 @@ def zoomout_schedule(k_start: int, k_end: int, step: int = 1) -> list[int]:
 
 
 def zoomout(C: torch.Tensor, evecs_src: torch.Tensor, evecs_tgt: torch.Tensor, mass_tgt: torch.Tensor,
-            k_end: int, step: int = 1, progress=None,
-            final_p2p: bool = True) -> tuple[torch.Tensor, torch.Tensor | None]:
+            k_end: int, step: int = 1, progress=None, final_p2p: bool = True,
+            samples: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
     """ZoomOut (Melzi et al. 2019): alternate point map and functional map, growing the basis.
 
     Args:
@@ -162,15 +162,33 @@ def zoomout(C: torch.Tensor, evecs_src: torch.Tensor, evecs_tgt: torch.Tensor, m
         progress: optional callable(i, n) per iteration.
         final_p2p: False skips the point map of the final C (one nearest-neighbour
             search saved when only the functional map is wanted, as inside the zero-shot loop).
+        samples: optional (idx (m,), weights (m,)) target vertices with quadrature weights
+            (:meth:`~diffumatch.spectral.PreparedShape.quadrature_samples`). The point maps
+            of all iterations but the last are then computed for these m vertices only and
+            each C is their weighted least-squares fit, which cuts the nearest-neighbour
+            work (the cost of ZoomOut) by n_T / m; the final point map uses all vertices.
     Returns:
         (C_end (k_end, k_end), p2p (n_T,) target -> source from the final map, or None).
     """
     k0 = C.shape[0]
     sizes = zoomout_schedule(k0, k_end, step)
-    p2p = fmap_to_p2p(C, evecs_src, evecs_tgt)
+    if samples is None:
+        p2p = fmap_to_p2p(C, evecs_src, evecs_tgt)
+        for it, k in enumerate(sizes):
+            C = p2p_to_fmap(p2p, evecs_src[:, :k], evecs_tgt[:, :k], mass_tgt)
+            p2p = fmap_to_p2p(C, evecs_src, evecs_tgt) if final_p2p or it + 1 < len(sizes) else None
+            if progress is not None:
+                progress(it + 1, len(sizes))
+        return C, p2p
+    idx, w = samples
+    phi_t = evecs_tgt[idx, :k_end]                       # (m, k_end)
+    gram = phi_t.T @ (w[:, None] * phi_t)                # (k_end, k_end); its leading blocks serve every k
+    p2p = fmap_to_p2p(C, evecs_src, phi_t)               # (m,) sample -> source
     for it, k in enumerate(sizes):
-        C = p2p_to_fmap(p2p, evecs_src[:, :k], evecs_tgt[:, :k], mass_tgt)
-        p2p = fmap_to_p2p(C, evecs_src, evecs_tgt) if final_p2p or it + 1 < len(sizes) else None
+        rhs = phi_t[:, :k].T @ (w[:, None] * evecs_src[p2p, :k])
+        C = torch.linalg.solve(gram[:k, :k], rhs)        # argmin_C sum_i w_i |C^T phi_t(i) - phi_s(p2p(i))|^2
+        if it + 1 < len(sizes):
+            p2p = fmap_to_p2p(C, evecs_src, phi_t)
         if progress is not None:
             progress(it + 1, len(sizes))
-    return C, p2p
+    return C, (fmap_to_p2p(C, evecs_src, evecs_tgt) if final_p2p else None)

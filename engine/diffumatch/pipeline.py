@@ -44,6 +44,7 @@ class MatchSettings:
     k_init: int = 30           # size of the solved map
     k_final: int = 150         # ZoomOut target size
     zoomout_step: int = 5      # basis increment per ZoomOut iteration (see docs/BENCHMARKS.md)
+    zoomout_samples: int = 0   # >0: intermediate ZoomOut point maps on this many target samples (fmaps.zoomout)
     lam_laplacian: float = 1e-3
     lam_resolvent: float = 1.0     # reference 100; tuned on FAUST training pairs (docs/BENCHMARKS.md)
     resolvent_gamma: float = 0.5
@@ -132,6 +133,20 @@ def descriptor_coefficients(source: PreparedShape, target: PreparedShape, settin
     return out
 
 
+def refine_map(C: torch.Tensor, source: PreparedShape, target: PreparedShape, settings: MatchSettings,
+               progress: Callable[[int, int], None] | None = None, k_end: int | None = None):
+    """ZoomOut of a (k, k) map to ``k_end`` (default ``settings.k_final``) with the settings' step
+    and target sampling. Returns (C_end (k_end, k_end), p2p (n_T,) target -> source tensors)."""
+    dev = settings.device
+    ops_s, ops_t = source.torch_ops(dev), target.torch_ops(dev)
+    samples = None
+    if settings.zoomout_samples > 0 and settings.zoomout_samples < target.n_verts:
+        idx, w = target.quadrature_samples(settings.zoomout_samples)
+        samples = (torch.as_tensor(idx, device=dev), torch.as_tensor(w, dtype=ops_t["mass"].dtype, device=dev))
+    return fmaps.zoomout(C, ops_s["evecs"], ops_t["evecs"], ops_t["mass"], k_end or settings.k_final,
+                         settings.zoomout_step, progress=progress, samples=samples)
+
+
 def initial_map(mask_kind: str, A_s: torch.Tensor, A_t: torch.Tensor, source: PreparedShape,
                 target: PreparedShape, settings: MatchSettings, prior=None) -> torch.Tensor:
     """The (k_init, k_init) mask-regularised map from descriptor coefficients.
@@ -155,7 +170,7 @@ def ini_zoomout(source: PreparedShape, target: PreparedShape, mask_kind: str, se
                 progress: ProgressFn | None = None, should_cancel=None, prior=None,
                 source_rotation: np.ndarray | None = None) -> Correspondence:
     """Random-weight DiffusionNet descriptors -> masked 30x30 solve -> ZoomOut -> point map."""
-    s, dev = settings, settings.device
+    s = settings
     timings = {}
     t0 = time.perf_counter()
     A_s, A_t = descriptor_coefficients(source, target, s, source_rotation)
@@ -170,15 +185,13 @@ def ini_zoomout(source: PreparedShape, target: PreparedShape, mask_kind: str, se
     check_cancel(should_cancel)
 
     t0 = time.perf_counter()
-    ops_s, ops_t = source.torch_ops(dev), target.torch_ops(dev)
 
     def zo_progress(i, n):
         check_cancel(should_cancel)
         if progress:
             progress("zoomout", 0.2 + 0.8 * i / n)
 
-    C, p2p = fmaps.zoomout(C_init, ops_s["evecs"], ops_t["evecs"], ops_t["mass"], s.k_final,
-                           s.zoomout_step, progress=zo_progress)
+    C, p2p = refine_map(C_init, source, target, s, zo_progress)
     timings["zoomout"] = time.perf_counter() - t0
     return Correspondence(p2p.cpu().numpy().astype(np.int64), C.cpu().numpy(), C_init.cpu().numpy(),
                           f"ini-zoomout-{mask_kind}", timings)
@@ -197,7 +210,6 @@ def zero_shot(source: PreparedShape, target: PreparedShape, settings: MatchSetti
             progress(f"optimising, step {i}/{n}", 0.9 * i / n)
 
     res = optimise_pair(source, target, prior, zs, step_progress, should_cancel, source_rotation)
-    ops_s, ops_t = source.torch_ops(settings.device), target.torch_ops(settings.device)
     t0 = time.perf_counter()
 
     def zo_progress(i, n):
@@ -205,8 +217,7 @@ def zero_shot(source: PreparedShape, target: PreparedShape, settings: MatchSetti
         if progress:
             progress("zoomout", 0.9 + 0.1 * i / n)
 
-    C, p2p = fmaps.zoomout(res.C12, ops_s["evecs"], ops_t["evecs"], ops_t["mass"], settings.k_final,
-                           settings.zoomout_step, progress=zo_progress)
+    C, p2p = refine_map(res.C12, source, target, settings, zo_progress)
     timings = {f"optimise_{k}": v for k, v in res.profile.items()}
     timings.update(optimise=res.seconds, zoomout=time.perf_counter() - t0, optimise_steps=res.steps)
     snaps = {n: {"raw": r.cpu().numpy(), "masked": m.cpu().numpy()} for n, (r, m) in res.snapshots.items()}

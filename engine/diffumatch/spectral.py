@@ -51,6 +51,7 @@ class PreparedShape:
     name: str = ""
     key: str = ""
     _torch_cache: dict = field(default_factory=dict, repr=False, compare=False)
+    _sample_cache: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
     def verts(self) -> np.ndarray:
@@ -67,6 +68,26 @@ class PreparedShape:
     @property
     def area(self) -> float:
         return float(self.mass.sum())
+
+    def quadrature_samples(self, m: int) -> tuple[np.ndarray, np.ndarray]:
+        """m vertices spread over the shape, each weighted by the area it stands for.
+
+        Farthest-point samples (Euclidean, from vertex 0, so deterministic); each sample's
+        weight is the summed lumped mass of the vertices nearest to it (its Voronoi cell),
+        so ``sum_i w_i f(x_i)`` approximates the surface integral of a smooth f. Memoised.
+        Returns: idx (m,) int64, weights (m,) float64 (summing to the shape's area).
+        """
+        m = min(int(m), self.n_verts)
+        if m not in self._sample_cache:
+            from scipy.spatial import cKDTree
+
+            from .mesh import farthest_point_samples
+
+            idx = farthest_point_samples(self.verts, m)
+            cell = cKDTree(self.verts[idx]).query(self.verts)[1]
+            weights = np.bincount(cell, weights=self.mass, minlength=m)
+            self._sample_cache[m] = (idx, weights)
+        return self._sample_cache[m]
 
     def torch_ops(self, device="cpu", dtype=None):
         """The operators as torch tensors on ``device`` (memoised per device/dtype).

@@ -1,6 +1,7 @@
 """Timing profile: shape preparation (cold / cached), ZoomOut 30->150, a whole match, peak memory."""
 from __future__ import annotations
 
+import dataclasses
 import os
 import shlex
 import statistics
@@ -18,6 +19,7 @@ from .report import append_row, git_revision, machine_description, peak_rss_mb, 
 
 TIMING_TABLE = ("timings", "Timings per shape / pair",
                 ["dataset", "what", "median s", "max s", "n", "peak RSS MB", "date", "git", "machine", "command"])
+SAMPLED_ZOOMOUT = 1000  # target samples of the profiled sampled-ZoomOut variant
 
 
 def _fast_mode_timings(names, meshes, shapes, settings) -> dict:
@@ -38,20 +40,26 @@ def _fast_mode_timings(names, meshes, shapes, settings) -> dict:
         t0 = time.perf_counter()
         distill_mask(prior, C, settings.mask_sigma, settings.mask_samples)
         dist.append(time.perf_counter() - t0)
-    cached_t, scratch_t = [], []
-    for a, b in zip(names[:-1], names[1:]):
-        t0 = time.perf_counter()
-        match(shapes[a], shapes[b], "ini-zoomout-diffmask", settings, prior=prior)
-        cached_t.append(time.perf_counter() - t0)
-        with tempfile.TemporaryDirectory() as cache:
+    rows = {f"mask distillation (N={settings.mask_samples}, one 30x30 map)": dist}
+    variants = {"": settings}
+    if settings.zoomout_samples == 0:  # also time the sampled ZoomOut (fmaps.zoomout, samples=...)
+        variants[f", ZoomOut on {SAMPLED_ZOOMOUT} target samples"] = dataclasses.replace(
+            settings, zoomout_samples=SAMPLED_ZOOMOUT)
+    for label, s in variants.items():
+        cached_t, scratch_t = [], []
+        for a, b in zip(names[:-1], names[1:]):
             t0 = time.perf_counter()
-            S = prepare_shape(*meshes[a], cache_dir=cache)
-            T = prepare_shape(*meshes[b], cache_dir=cache)
-            match(S, T, "ini-zoomout-diffmask", settings, prior=prior)
-            scratch_t.append(time.perf_counter() - t0)
-    return {f"mask distillation (N={settings.mask_samples}, one 30x30 map)": dist,
-            "fast mode match (bases cached)": cached_t,
-            "fast mode match (bases from scratch)": scratch_t}
+            match(shapes[a], shapes[b], "ini-zoomout-diffmask", s, prior=prior)
+            cached_t.append(time.perf_counter() - t0)
+            with tempfile.TemporaryDirectory() as cache:
+                t0 = time.perf_counter()
+                S = prepare_shape(*meshes[a], cache_dir=cache)
+                T = prepare_shape(*meshes[b], cache_dir=cache)
+                match(S, T, "ini-zoomout-diffmask", s, prior=prior)
+                scratch_t.append(time.perf_counter() - t0)
+        rows[f"fast mode match{label} (bases cached)"] = cached_t
+        rows[f"fast mode match{label} (bases from scratch)"] = scratch_t
+    return rows
 
 
 def _full_mode_timings(names, shapes, settings, prior, n_pairs: int) -> dict:
