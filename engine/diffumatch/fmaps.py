@@ -182,11 +182,13 @@ def zoomout(C: torch.Tensor, evecs_src: torch.Tensor, evecs_tgt: torch.Tensor, m
         return C, p2p
     idx, w = samples
     phi_t = evecs_tgt[idx, :k_end]                       # (m, k_end)
-    gram = phi_t.T @ (w[:, None] * phi_t)                # (k_end, k_end); its leading blocks serve every k
+    # Cholesky factor of the weighted Gram matrix; the leading k x k block of the factor is the
+    # factor of the leading block of the Gram matrix, so one factorisation serves every size
+    chol = torch.linalg.cholesky(phi_t.T @ (w[:, None] * phi_t))   # (k_end, k_end)
     p2p = fmap_to_p2p(C, evecs_src, phi_t)               # (m,) sample -> source
     for it, k in enumerate(sizes):
         rhs = phi_t[:, :k].T @ (w[:, None] * evecs_src[p2p, :k])
-        C = torch.linalg.solve(gram[:k, :k], rhs)        # argmin_C sum_i w_i |C^T phi_t(i) - phi_s(p2p(i))|^2
+        C = torch.cholesky_solve(rhs, chol[:k, :k])      # argmin_C sum_i w_i |C^T phi_t(i) - phi_s(p2p(i))|^2
         if it + 1 < len(sizes):
             p2p = fmap_to_p2p(C, evecs_src, phi_t)
         if progress is not None:

@@ -101,12 +101,17 @@ def farthest_point_samples(verts: np.ndarray, n: int, start: int = 0) -> np.ndar
     """(min(n, len(verts)),) vertex indices spread over the shape by greedy farthest-point
     sampling in Euclidean distance, starting at vertex ``start`` (deterministic)."""
     n = min(int(n), len(verts))
+    v = np.asarray(verts, dtype=np.float64)
+    sq = np.einsum("ij,ij->i", v, v)
     idx = np.empty(n, dtype=np.int64)
     idx[0] = start
-    dist = np.linalg.norm(verts - verts[start], axis=1)
+    # squared distances as |v|^2 - 2 v.p + |p|^2: one mat-vec per sample instead of a
+    # (n, 3) difference array (the greedy order only needs the ranking, so no square root)
+    dist = sq - 2.0 * (v @ v[start]) + sq[start]
     for i in range(1, n):
-        idx[i] = int(np.argmax(dist))
-        dist = np.minimum(dist, np.linalg.norm(verts - verts[idx[i]], axis=1))
+        j = int(np.argmax(dist))
+        idx[i] = j
+        np.minimum(dist, sq - 2.0 * (v @ v[j]) + sq[j], out=dist)
     return idx
 
 
