@@ -19,7 +19,7 @@ from .report import append_row, git_revision, machine_description, peak_rss_mb, 
 
 TIMING_TABLE = ("timings", "Timings per shape / pair",
                 ["dataset", "what", "median s", "max s", "n", "peak RSS MB", "date", "git", "machine", "command"])
-SAMPLED_ZOOMOUT = 1000  # target samples of the profiled sampled-ZoomOut variant
+SAMPLED_ZOOMOUT = 1500  # target samples of the profiled sampled-ZoomOut variant (FAUST_r all pairs: 2.37 vs 2.35 exact)
 
 
 def _fast_mode_timings(names, meshes, shapes, settings) -> dict:
