@@ -44,8 +44,9 @@ import numpy as np
 import torch
 
 from . import fmaps
-from .diffusionnet import FeatureNetSettings, xyz_features
+from .diffusionnet import FeatureNetSettings
 from .mesh import farthest_point_samples, mean_edge_length
+from .pipeline import MatchSettings, check_cancel, ini_zoomout, initial_map, refine_map, shape_coefficients
 from .spectral import PreparedShape, biharmonic_embedding, vertex_normals
 
 
@@ -171,19 +172,10 @@ def rotation_angle_deg(A: np.ndarray, B: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(A.T @ B) - 1.0) / 2.0, -1.0, 1.0))))
 
 
-def _coefficients(net, shape: PreparedShape, k: int, rotation: np.ndarray | None, device):
-    ops = shape.torch_ops(device)
-    with torch.no_grad():
-        feats = net(xyz_features(shape, device, rotation), ops)
-    return fmaps.spectral_coefficients(ops["evecs"][:, :k], ops["mass"], feats)
-
-
 def _cheap_map(A_s, A_t, source, target, settings, mask_kind: str, prior, k_end: int) -> np.ndarray:
     """(n_T,) target -> source point map of one candidate's descriptor coefficients: the
     method's own masked solve (:func:`~diffumatch.pipeline.initial_map`) refined by ZoomOut
     k_init -> k_end, i.e. the fast mode in miniature."""
-    from .pipeline import initial_map, refine_map
-
     C = initial_map(mask_kind, A_s, A_t, source, target, settings, prior)
     _, p2p = refine_map(C, source, target, settings, k_end=k_end)
     return p2p.cpu().numpy()
@@ -241,14 +233,12 @@ class _CheapScorer:
         # a small network is enough too, and it keeps the forward passes cheap
         self.net = FeatureNetSettings(width=32, blocks=2, out=64, k_eig=64).build(settings.seed)
         self.net = self.net.to(settings.device).eval()
-        self.A_t = _coefficients(self.net, target, settings.k_init, None, settings.device)
+        self.A_t = shape_coefficients(self.net, target, settings.k_init, settings.device)
 
     def __call__(self, R: np.ndarray):
-        from .pipeline import check_cancel
-
         check_cancel(self.should_cancel)
         s = self.settings
-        A_s = _coefficients(self.net, self.source, s.k_init, R, s.device)
+        A_s = shape_coefficients(self.net, self.source, s.k_init, s.device, R)
         p2p = _cheap_map(A_s, self.A_t, self.source, self.target, s, self.mask_kind, self.prior, self.k_end)
         return self.distortion(p2p), p2p
 
@@ -277,8 +267,6 @@ def estimate_rotation(source: PreparedShape, target: PreparedShape, *, settings=
             short axes: arms held forward make a body deeper than it is wide).
         should_cancel: polled before each cheap map (raises ``Cancelled``).
     """
-    from .pipeline import MatchSettings
-
     score = _CheapScorer(source, target, settings or MatchSettings(), mask_kind, prior,
                          MapDistortion(source, target), should_cancel)
     scored = score.score_candidates(plausible_rotations(source, target), expand_above)
@@ -337,11 +325,17 @@ def symmetry_map(shape: PreparedShape, settings, should_cancel=None) -> np.ndarr
     Args:
         settings: the pipeline's :class:`MatchSettings` (seed, masks, device); the
             self-maps are refined to at most 60 eigenpairs (they only seed a ZoomOut).
+            The result is memoised in ``shape.memo`` per settings.
         should_cancel: polled by the self-matches (raises ``Cancelled``).
     """
-    from .pipeline import ini_zoomout
-
     quick = replace(settings, k_final=min(settings.k_final, 60))
+    key = ("symmetry", repr(quick))  # memoised per shape: a benchmark source meets many targets
+    if key not in shape.memo:
+        shape.memo[key] = _symmetry_map(shape, quick, should_cancel)
+    return shape.memo[key]
+
+
+def _symmetry_map(shape: PreparedShape, quick, should_cancel) -> np.ndarray | None:
     axes = _principal_frame(shape)[1]
     max_error = 2.0 * mean_edge_length(shape.verts, shape.faces)
     best = None
@@ -374,8 +368,6 @@ def unmirror(source: PreparedShape, target: PreparedShape, p2p: np.ndarray, sett
         sigma = symmetry_map(source, settings, should_cancel)
     if sigma is None:
         return None
-    from .pipeline import refine_map
-
     dev, k0 = settings.device, settings.k_init
     ops_s, ops_t = source.torch_ops(dev), target.torch_ops(dev)
     C0 = fmaps.p2p_to_fmap(torch.as_tensor(sigma[p2p], device=dev), ops_s["evecs"][:, :k0],

@@ -91,9 +91,13 @@ class Correspondence:
     snapshots: dict = field(default_factory=dict)
 
 
-def _descriptors(shape: PreparedShape, net, device, rotation=None) -> torch.Tensor:
+def shape_coefficients(net, shape: PreparedShape, k: int, device, rotation: np.ndarray | None = None) -> torch.Tensor:
+    """(k, d) spectral coefficients of a (frozen) feature net's descriptors on XYZ, the XYZ
+    first rotated by ``rotation`` (3, 3) if given. No gradient."""
+    ops = shape.torch_ops(device)
     with torch.no_grad():
-        return net(xyz_features(shape, device, rotation), shape.torch_ops(device))
+        feats = net(xyz_features(shape, device, rotation), ops)
+    return fmaps.spectral_coefficients(ops["evecs"][:, :k], ops["mass"], feats)
 
 
 def check_cancel(should_cancel) -> None:
@@ -125,12 +129,8 @@ def descriptor_coefficients(source: PreparedShape, target: PreparedShape, settin
     """Random-weight DiffusionNet on XYZ -> spectral coefficients (k_init, d) on both shapes."""
     s, dev = settings, settings.device
     net = s.net.build(s.seed).to(dev).eval()
-    k = s.k_init
-    out = []
-    for shape, rot in ((source, source_rotation), (target, None)):
-        ops = shape.torch_ops(dev)
-        out.append(fmaps.spectral_coefficients(ops["evecs"][:, :k], ops["mass"], _descriptors(shape, net, dev, rot)))
-    return out
+    return [shape_coefficients(net, source, s.k_init, dev, source_rotation),
+            shape_coefficients(net, target, s.k_init, dev)]
 
 
 def refine_map(C: torch.Tensor, source: PreparedShape, target: PreparedShape, settings: MatchSettings,

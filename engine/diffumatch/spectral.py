@@ -51,7 +51,8 @@ class PreparedShape:
     name: str = ""
     key: str = ""
     _torch_cache: dict = field(default_factory=dict, repr=False, compare=False)
-    _sample_cache: dict = field(default_factory=dict, repr=False, compare=False)
+    # derived data the engine memoises per shape (quadrature samples, the symmetry self-map)
+    memo: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
     def verts(self) -> np.ndarray:
@@ -78,7 +79,7 @@ class PreparedShape:
         Returns: idx (m,) int64, weights (m,) float64 (summing to the shape's area).
         """
         m = min(int(m), self.n_verts)
-        if m not in self._sample_cache:
+        if ("samples", m) not in self.memo:
             from scipy.spatial import cKDTree
 
             from .mesh import farthest_point_samples
@@ -86,8 +87,8 @@ class PreparedShape:
             idx = farthest_point_samples(self.verts, m)
             cell = cKDTree(self.verts[idx]).query(self.verts)[1]
             weights = np.bincount(cell, weights=self.mass, minlength=m)
-            self._sample_cache[m] = (idx, weights)
-        return self._sample_cache[m]
+            self.memo[("samples", m)] = (idx, weights)
+        return self.memo[("samples", m)]
 
     def torch_ops(self, device="cpu", dtype=None):
         """The operators as torch tensors on ``device`` (memoised per device/dtype).
