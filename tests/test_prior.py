@@ -168,8 +168,10 @@ def test_anny_generator_respects_phenotype_ranges_and_pose_scale():
                           pose_scale=0.0)
     a, b = still.sample(2)
     assert np.allclose(a, b, atol=1e-5) and np.allclose(a, still.template(), atol=1e-5)
-    posed = AnnyGenerator(seed=1, pose_scale=1.0)
+    posed = AnnyGenerator(seed=1, pose_scale=1.0, phenotype_ranges={"age": (0.9, 1.0)})
     assert posed.max_deg.max() > 0 and np.allclose(AnnyGenerator(seed=1).max_deg, 1.5 * posed.max_deg)
+    # given ranges are merged into the defaults, as prior-data --phenotype does
+    assert posed.phenotype_ranges == {**ANNY_PHENOTYPE_RANGES, "age": (0.9, 1.0)}
 
 
 def test_gaussian_prior_is_the_closed_form_posterior_mean(tmp_path):

@@ -77,7 +77,11 @@ def random_rotations(n: int, max_deg: np.ndarray, rng: np.random.Generator) -> n
 
 
 class AnnyGenerator:
-    """Random people from the `anny` model (needs ``pip install anny``)."""
+    """Random people from the `anny` model (needs ``pip install anny``).
+
+    ``phenotype_ranges`` (name -> (lo, hi)) is merged into :data:`ANNY_PHENOTYPE_RANGES`
+    (a parameter in neither is drawn from [0, 1]); ``pose_scale`` replaces :data:`ANNY_POSE_SCALE`.
+    """
 
     def __init__(self, seed: int = 0, phenotype_ranges: dict | None = None, pose_scale: float | None = None):
         try:
@@ -88,7 +92,7 @@ class AnnyGenerator:
         self.torch = torch
         self.model = anny.Anny().to(dtype=torch.float32)
         self.rng = np.random.default_rng(seed)
-        self.phenotype_ranges = ANNY_PHENOTYPE_RANGES if phenotype_ranges is None else phenotype_ranges
+        self.phenotype_ranges = {**ANNY_PHENOTYPE_RANGES, **(phenotype_ranges or {})}
         labels = list(self.model.bone_labels)
         self.pose_scale = ANNY_POSE_SCALE if pose_scale is None else pose_scale
         self.max_deg = np.zeros(len(labels))
@@ -153,7 +157,7 @@ def build_dataset(source: str, out_path: str, n_shapes: int = 400, n_maps: int =
     t0 = time.perf_counter()
     rng = np.random.default_rng(seed)
     if source == "anny":
-        gen = AnnyGenerator(seed, {**ANNY_PHENOTYPE_RANGES, **(phenotype_ranges or {})}, pose_scale)
+        gen = AnnyGenerator(seed, phenotype_ranges, pose_scale)
         faces = gen.faces
         template = gen.template()
 
