@@ -23,7 +23,8 @@ def match(source, target, *, mode: str = "fast", uv=True, color=False, vertex_gr
         uv / color: True (the source's active layer), a layer name, or False.
         vertex_groups: transfer all of the source's vertex groups.
         arap: also create ``<source>_in_<target>_topology``.
-        mode: "fast" or "full"; ``method`` overrides it with an engine method name.
+        mode: "fast", "learned" (the fast mode with the learned mask) or "full"; ``method``
+            overrides it with an engine method name.
         iterations: optimisation steps of the full mode.
         align: "auto" (estimate a rigid rotation of the source first) or "none".
     Returns:

@@ -29,7 +29,7 @@ def parse(argv):
     p.add_argument("--vertex-groups", action="store_true", help="transfer all vertex groups")
     p.add_argument("--arap", action="store_true", help="add <source>_in_<target>_topology")
     p.add_argument("--arap-iterations", type=int, default=20)
-    p.add_argument("--mode", default="fast", choices=["fast", "full"])
+    p.add_argument("--mode", default="fast", choices=["fast", "learned", "full"])
     p.add_argument("--method", default="", help="an engine method name overriding --mode")
     p.add_argument("--iterations", type=int, default=50, help="optimisation steps of --mode full")
     p.add_argument("--align", default="auto", choices=["auto", "none"],

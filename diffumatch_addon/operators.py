@@ -18,6 +18,8 @@ from . import exchange, runner
 from .exchange import InputError
 
 MODES = [("fast", "Fast", "Axiomatic zero-shot matching (resolvent mask): no learned weights, seconds per pair"),
+         ("learned", "Fast, Learned Mask", "The quick mode with the mask distilled from the learned prior of "
+          "people: better on human characters, worse on animals; seconds per pair"),
          ("full", "Full", "Full DiffuMatch with the learned spectral prior (slower, more robust)")]
 DEVICE_ITEMS = [("DEFAULT", "Default", "The device set in the add-on preferences"),
                 ("cpu", "CPU", ""), ("cuda", "CUDA", ""), ("mps", "Apple GPU", "")]

@@ -15,7 +15,7 @@ import pytest
 ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), ".."))
 SCRIPTS = os.path.join(ROOT, "tests", "blender")
 CASES = ["install", "transfers_match_engine_output", "corner_colours_and_modifiers",
-         "arap_object_has_target_topology", "undo_removes_result", "loose_parts_and_ngons", "python_api",
+         "arap_object_has_target_topology", "undo_removes_result", "loose_parts_and_ngons", "python_api", "learned_mask_mode",
          "one_object_selected", "same_object_twice", "non_mesh_object", "empty_mesh", "nan_coordinates",
          "nothing_to_transfer", "missing_layers", "topology_changing_target_modifier",
          "engine_interpreter_missing", "engine_lacks_dependencies", "engine_killed_mid_run",

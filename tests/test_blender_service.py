@@ -110,8 +110,10 @@ def test_service_reports_bad_input_and_unknown_mode(tmp_path):
 def test_addon_modes_resolve_to_pipeline_methods():
     from diffumatch.service import resolve_method
 
-    # Fast is the resolvent pipeline (the most accurate quick method measured), Full is DiffuMatch
+    # Fast is the resolvent pipeline (no shape class assumed), Learned Mask the engine's fast
+    # mode (the mask from the prior of people), Full is DiffuMatch
     assert resolve_method("fast") == "ini-zoomout-resolvent"
+    assert resolve_method("learned") == "ini-zoomout-diffmask"
     assert resolve_method("full") == "full"
     assert resolve_method("ini-zoomout-diffmask") == "ini-zoomout-diffmask"
 

@@ -51,10 +51,13 @@ EXIT_CODES = {"internal": 1, "bad_input": 2, "missing_dependency": 3, "cancelled
 #: Add-on mode -> candidate pipeline methods, first available wins. New pipelines plug
 #: in by adding their name to pipeline.METHODS / MODE_ALIASES (then a mode of that name
 #: works directly) or by listing it here. The add-on's Fast is the resolvent-mask
-#: pipeline: the most accurate quick method on all three benchmark sets (docs/BENCHMARKS.md:
-#: FAUST_r 3.17 / TOSCA_r 9.32 on all pairs; the learned-mask ``fast`` alias is behind it).
+#: pipeline, which knows nothing of any shape class; its Learned Mask mode is the engine's
+#: ``fast`` (the mask distilled from a prior of people): on all pairs (docs/BENCHMARKS.md)
+#: better on people (FAUST_r 2.35 against 3.17), worse on animals (TOSCA_r 10.44 against 9.32
+#: as given, 7.78 against 7.15 with --align auto).
 SERVICE_MODES = {
     "fast": ("ini-zoomout-resolvent",),
+    "learned": ("ini-zoomout-diffmask",),
     "full": ("full",),
 }
 

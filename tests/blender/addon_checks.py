@@ -287,6 +287,17 @@ def python_api():
     return repr(created)
 
 
+@case
+def learned_mask_mode():
+    # the panel's "Fast, Learned Mask" runs the engine's fast mode (the shipped prior's mask)
+    src, tgt = pair()
+    assert run(mode="learned", method="", transfer_uv=True, align="NONE") == {"FINISHED"}
+    with open(os.path.join(last_job(), "job.json")) as fh:
+        assert json.load(fh)["mode"] == "learned"
+    assert "DiffuMatch_UV" in tgt.data.uv_layers
+    return "ini-zoomout-diffmask"
+
+
 # ---------------------------------------------------------------------- bad input cases
 
 
