@@ -1,3 +1,4 @@
+import pytest
 import torch
 
 from conftest import permuted
@@ -41,19 +42,26 @@ def test_masks_shapes_and_zero_on_matching_spectra():
     assert s.shape == (20, 30) and s[0, 0] == 0 and s[10, 20] == 0 and s.max() == 1
 
 
-def test_zoomout_recovers_a_vertex_permutation_exactly(creature, tmp_path):
+@pytest.mark.parametrize("samples,k,step", [(0, 80, 1), (400, 60, 2)])
+def test_zoomout_recovers_a_vertex_permutation_exactly(creature, tmp_path, samples, k, step):
+    # samples > 0: the sampled variant fits C on that many of the 2562 target vertices; the
+    # final point map uses all of them and must still be the exact ground truth
     v, f = creature
     vp, fp, perm = permuted(v, f)
-    src = prepare_shape(v, f, k=80, cache_dir=str(tmp_path))
-    tgt = prepare_shape(vp, fp, k=80, cache_dir=str(tmp_path))
+    src = prepare_shape(v, f, k=k, cache_dir=str(tmp_path))
+    tgt = prepare_shape(vp, fp, k=k, cache_dir=str(tmp_path))
     ops_s, ops_t = src.torch_ops(dtype=torch.float64), tgt.torch_ops(dtype=torch.float64)
     # ground-truth map: target vertex i is source vertex perm[i]
     gt = torch.as_tensor(perm)
     C_gt = fmaps.p2p_to_fmap(gt, ops_s["evecs"][:, :20], ops_t["evecs"][:, :20], ops_t["mass"])
     noisy = C_gt + 0.05 * torch.randn(C_gt.shape, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
-    C, p2p = fmaps.zoomout(noisy, ops_s["evecs"], ops_t["evecs"], ops_t["mass"], 80, step=1)
+    quad = None
+    if samples:
+        idx, w = tgt.quadrature_samples(samples)
+        quad = (torch.as_tensor(idx), torch.as_tensor(w))
+    C, p2p = fmaps.zoomout(noisy, ops_s["evecs"], ops_t["evecs"], ops_t["mass"], k, step=step, samples=quad)
     assert torch.equal(p2p, gt)
-    assert torch.allclose(C.abs().diagonal(), torch.ones(80, dtype=torch.float64), atol=1e-6)
+    assert torch.allclose(C.abs().diagonal(), torch.ones(k, dtype=torch.float64), atol=1e-6)
 
 
 def test_p2p_fmap_roundtrip_identity(small_creature, tmp_path):
@@ -68,24 +76,6 @@ def test_p2p_fmap_roundtrip_identity(small_creature, tmp_path):
 def test_zoomout_schedule():
     assert fmaps.zoomout_schedule(30, 150, 1)[:2] == [31, 32] and fmaps.zoomout_schedule(30, 150, 1)[-1] == 150
     assert fmaps.zoomout_schedule(30, 150, 50) == [80, 130, 150]
-
-
-def test_sampled_zoomout_recovers_a_vertex_permutation(creature, tmp_path):
-    # the sampled variant fits C on 400 of the 2562 target vertices; the final point map
-    # uses all of them and must still be the exact ground truth
-    v, f = creature
-    vp, fp, perm = permuted(v, f)
-    src = prepare_shape(v, f, k=60, cache_dir=str(tmp_path))
-    tgt = prepare_shape(vp, fp, k=60, cache_dir=str(tmp_path))
-    ops_s, ops_t = src.torch_ops(dtype=torch.float64), tgt.torch_ops(dtype=torch.float64)
-    gt = torch.as_tensor(perm)
-    C_gt = fmaps.p2p_to_fmap(gt, ops_s["evecs"][:, :20], ops_t["evecs"][:, :20], ops_t["mass"])
-    noisy = C_gt + 0.05 * torch.randn(C_gt.shape, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
-    idx, w = tgt.quadrature_samples(400)
-    C, p2p = fmaps.zoomout(noisy, ops_s["evecs"], ops_t["evecs"], ops_t["mass"], 60, step=2,
-                           samples=(torch.as_tensor(idx), torch.as_tensor(w)))
-    assert torch.equal(p2p, gt)
-    assert torch.allclose(C.abs().diagonal(), torch.ones(60, dtype=torch.float64), atol=1e-6)
 
 
 def test_quadrature_samples_cover_the_area(small_creature, tmp_path):
