@@ -84,3 +84,12 @@ def test_quadrature_samples_cover_the_area(small_creature, tmp_path):
     assert idx.shape == (100,) and len(set(idx.tolist())) == 100
     assert (w > 0).all() and abs(w.sum() - s.area) < 1e-9 * s.area
     assert s.quadrature_samples(100)[0] is idx  # memoised
+
+
+def test_sampled_zoomout_refuses_fewer_samples_than_basis_functions(small_creature, tmp_path):
+    s = prepare_shape(*small_creature, k=30, cache_dir=str(tmp_path))
+    ops = s.torch_ops()
+    idx, w = s.quadrature_samples(25)
+    with pytest.raises(ValueError, match="more target samples"):
+        fmaps.zoomout(torch.eye(20), ops["evecs"], ops["evecs"], ops["mass"], 30, step=5,
+                      samples=(torch.as_tensor(idx), torch.as_tensor(w, dtype=torch.float32)))

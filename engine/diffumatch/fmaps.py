@@ -181,6 +181,9 @@ def zoomout(C: torch.Tensor, evecs_src: torch.Tensor, evecs_tgt: torch.Tensor, m
                 progress(it + 1, len(sizes))
         return C, p2p
     idx, w = samples
+    if idx.shape[0] <= k_end:
+        raise ValueError(f"sampled ZoomOut needs more target samples than basis functions "
+                         f"({idx.shape[0]} samples for k = {k_end})")
     phi_t = evecs_tgt[idx, :k_end]                       # (m, k_end)
     # Cholesky factor of the weighted Gram matrix; the leading k x k block of the factor is the
     # factor of the leading block of the Gram matrix, so one factorisation serves every size

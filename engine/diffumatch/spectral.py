@@ -37,6 +37,7 @@ class PreparedShape:
             in the frame ``frames`` (DiffusionNet's spatial gradient features).
         frames: (n, 3, 3) per-vertex [x axis, y axis, normal].
         name: a label for reports.
+        memo: derived data memoised by the engine (see :meth:`quadrature_samples`).
         key: the content hash the operators were cached under.
     """
 
