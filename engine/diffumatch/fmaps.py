@@ -173,27 +173,27 @@ def zoomout(C: torch.Tensor, evecs_src: torch.Tensor, evecs_tgt: torch.Tensor, m
     k0 = C.shape[0]
     sizes = zoomout_schedule(k0, k_end, step)
     if samples is None:
-        p2p = fmap_to_p2p(C, evecs_src, evecs_tgt)
-        for it, k in enumerate(sizes):
-            C = p2p_to_fmap(p2p, evecs_src[:, :k], evecs_tgt[:, :k], mass_tgt)
-            p2p = fmap_to_p2p(C, evecs_src, evecs_tgt) if final_p2p or it + 1 < len(sizes) else None
-            if progress is not None:
-                progress(it + 1, len(sizes))
-        return C, p2p
-    idx, w = samples
-    if idx.shape[0] <= k_end:
-        raise ValueError(f"sampled ZoomOut needs more target samples than basis functions "
-                         f"({idx.shape[0]} samples for k = {k_end})")
-    phi_t = evecs_tgt[idx, :k_end]                       # (m, k_end)
-    # Cholesky factor of the weighted Gram matrix; the leading k x k block of the factor is the
-    # factor of the leading block of the Gram matrix, so one factorisation serves every size
-    chol = torch.linalg.cholesky(phi_t.T @ (w[:, None] * phi_t))   # (k_end, k_end)
-    p2p = fmap_to_p2p(C, evecs_src, phi_t)               # (m,) sample -> source
+        query = evecs_tgt                                 # point maps of every target vertex
+
+        def fit(p2p, k):                                  # the exact projection Phi_T^T M_T Phi_S[p2p]
+            return p2p_to_fmap(p2p, evecs_src[:, :k], evecs_tgt[:, :k], mass_tgt)
+    else:
+        idx, w = samples
+        if idx.shape[0] <= k_end:
+            raise ValueError(f"sampled ZoomOut needs more target samples than basis functions "
+                             f"({idx.shape[0]} samples for k = {k_end})")
+        query = evecs_tgt[idx, :k_end]                    # (m, k_end): point maps of the samples only
+        # Cholesky factor of the weighted Gram matrix; the leading k x k block of the factor is the
+        # factor of the leading block of the Gram matrix, so one factorisation serves every size
+        chol = torch.linalg.cholesky(query.T @ (w[:, None] * query))   # (k_end, k_end)
+
+        def fit(p2p, k):                                  # argmin_C sum_i w_i |C^T phi_t(i) - phi_s(p2p(i))|^2
+            return torch.cholesky_solve(query[:, :k].T @ (w[:, None] * evecs_src[p2p, :k]), chol[:k, :k])
+    p2p = fmap_to_p2p(C, evecs_src, query)
     for it, k in enumerate(sizes):
-        rhs = phi_t[:, :k].T @ (w[:, None] * evecs_src[p2p, :k])
-        C = torch.cholesky_solve(rhs, chol[:k, :k])      # argmin_C sum_i w_i |C^T phi_t(i) - phi_s(p2p(i))|^2
+        C = fit(p2p, k)
         if it + 1 < len(sizes):
-            p2p = fmap_to_p2p(C, evecs_src, phi_t)
+            p2p = fmap_to_p2p(C, evecs_src, query)
         if progress is not None:
             progress(it + 1, len(sizes))
     return C, (fmap_to_p2p(C, evecs_src, evecs_tgt) if final_p2p else None)
