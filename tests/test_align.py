@@ -101,6 +101,32 @@ def test_probe_runs_pick_the_rotation_of_a_rotated_copy(small_creature):
     wide = probe_rotation(src, tgt, load_prior(None, "cpu"), settings, 10, expand_above=-1.0, n_extra=2)
     assert wide.n_candidates == len(wide.scores) == n_plausible + 2
     assert _angle_deg(wide.rotation, R) < 10.0
+    # the close runners-up come back for the caller to race; a ratio of 0 returns none
+    assert al.distortion is not None and len(al.runners_up) <= 1
+    assert probe_rotation(src, tgt, load_prior(None, "cpu"), settings, 10, n_extra=0,
+                          race_ratio=0.0).runners_up == []
+    raced = probe_rotation(src, tgt, load_prior(None, "cpu"), settings, 10, n_extra=0, race_ratio=np.inf, n_race=3)
+    assert len(raced.runners_up) == 2
+    assert all(np.allclose(Q @ Q.T, np.eye(3), atol=1e-6) for Q in raced.runners_up)
+
+
+def test_the_race_keeps_the_least_distorted_final_map(small_creature):
+    from types import SimpleNamespace
+
+    from scipy.spatial import cKDTree
+
+    from diffumatch.align import Alignment, MapDistortion, race_runners_up
+
+    v, f = small_creature
+    src, tgt = prepare_shape(v, f, k=60), prepare_shape(v, f, k=60)
+    w, axes = np.linalg.eigh(np.cov(src.verts.T))
+    turn = Rotation.from_rotvec(np.pi * axes[:, 0]).as_matrix()
+    swapped = cKDTree(src.verts).query(src.verts @ turn.T)[1]
+    maps = {0: swapped, 1: np.arange(len(v))}  # the winner's run is head <-> tail, the runner-up's right
+    al = Alignment(np.eye(3), 0.1, [0.1, 0.11], 2, [turn], MapDistortion(src, tgt, n_samples=100))
+    best, R, values = race_runners_up(SimpleNamespace(p2p=maps[0]), al, lambda Q: SimpleNamespace(p2p=maps[1]))
+    assert np.array_equal(best.p2p, maps[1]) and np.allclose(R, turn)
+    assert values[1] < 1e-6 < values[0]
 
 
 def test_distortion_tells_an_isometry_from_a_front_back_swap(small_creature):

@@ -28,6 +28,9 @@ real optimiser, ``probe_steps`` steps) per plausible candidate, whose map is sco
 same distortion (its relative properness ``L_proper / ||C_raw||^2`` did this before and
 picked a front/back swap on 2 of the first 10 SCAPE_a pairs that the distortion gets right);
 when the cheap maps find no plausible candidate good, the two best others are probed too.
+Ten probe steps can rank a head/tail swap of an animal first, so a runner-up whose probe
+came close is run to the end as well and the less distorted final map wins
+(:func:`race_runners_up`, ``MatchSettings.align_race_ratio``).
 
 :func:`orientation_score` tells an orientation-preserving map (> 0) from a mirrored
 one (< 0) by the sign of mapped triangle normals against the source's normals. A map
@@ -38,7 +41,7 @@ the source's left/right symmetry; :func:`unmirror` composes it with that symmetr
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -55,12 +58,17 @@ class Alignment:
     """rotation (3, 3): apply to source coordinates; score: the map distortion of the chosen
     candidate (before the probe's final rigid refit); scores: the distortion of every candidate
     scored (plausible ones, plus the others when they were scored or probed too);
-    n_candidates: how many that was."""
+    n_candidates: how many that was; runners_up: full mode only, rotations (3, 3) of the probed
+    candidates whose probe maps came close to the winner's (:func:`probe_rotation`), best first,
+    each refined like the winner; distortion: the :class:`MapDistortion` that scored them, to
+    score the runs' final maps with (:func:`race_runners_up`)."""
 
     rotation: np.ndarray
     score: float
     scores: list
     n_candidates: int
+    runners_up: list = field(default_factory=list)
+    distortion: "MapDistortion | None" = None
 
 
 def _principal_frame(shape: PreparedShape) -> tuple[np.ndarray, np.ndarray]:
@@ -114,7 +122,7 @@ def plausible_rotations(source: PreparedShape, target: PreparedShape, ratio: flo
 
 def probe_rotation(source: PreparedShape, target: PreparedShape, prior, settings, probe_steps: int = 10,
                    progress=None, should_cancel=None, refine: bool = True, expand_above: float = 0.25,
-                   n_extra: int = 2) -> Alignment:
+                   n_extra: int = 2, race_ratio: float = 1.5, n_race: int = 2) -> Alignment:
     """Choose the source rotation by short zero-shot runs from the candidates (see module doc).
 
     Each plausible candidate's probe map (its raw map after ``probe_steps`` steps, ZoomOut
@@ -128,6 +136,13 @@ def probe_rotation(source: PreparedShape, target: PreparedShape, prior, settings
     changes tilt them by 20-30 degrees), so with ``refine`` the winner is corrected by a
     rigid Procrustes fit through its probe map, unless that fit turns it by more than 45
     degrees (then the map is too poor to trust).
+
+    Ten steps do not always tell a head/tail swap of an animal from the right candidate
+    (TOSCA_r cat1 -> cat6: probe distortions 0.238 wrong, 0.263 right; after the full run
+    0.146 against 0.105). So the candidates whose probe distortion is within ``race_ratio``
+    of the winner's (at most ``n_race`` in all, winner included) come back as
+    ``runners_up``, for the caller to run to the end and judge by their final maps
+    (:func:`race_runners_up`).
 
     Args:
         settings: the pipeline's :class:`~diffumatch.pipeline.MatchSettings`; each probe runs
@@ -158,13 +173,36 @@ def probe_rotation(source: PreparedShape, target: PreparedShape, prior, settings
         scores.append(distortion(maps[-1]))
         if progress is not None:
             progress(i + 1, len(cands))
-    best = int(np.argmin(scores))
-    R = cands[best]
-    if refine:
-        R_fit = procrustes_rotation(source.verts[maps[best]], target.verts, target.mass)
-        if rotation_angle_deg(R_fit, R) <= 45.0:
-            R = R_fit
-    return Alignment(R, scores[best], scores, len(cands))
+    def refined(i):
+        if not refine:
+            return cands[i]
+        R_fit = procrustes_rotation(source.verts[maps[i]], target.verts, target.mass)
+        return R_fit if rotation_angle_deg(R_fit, cands[i]) <= 45.0 else cands[i]
+
+    order = [int(i) for i in np.argsort(scores)]
+    best = order[0]
+    close = [i for i in order[1:max(n_race, 1)] if scores[i] <= race_ratio * scores[best]]
+    return Alignment(refined(best), scores[best], scores, len(cands), [refined(i) for i in close], distortion)
+
+
+def race_runners_up(first, alignment: Alignment, run):
+    """Run the full method from each of ``alignment.runners_up`` and keep the least distorted.
+
+    Args:
+        first: the result (with a ``p2p`` (n_T,) attribute) of the run from ``alignment.rotation``.
+        run: ``run(rotation) -> result`` of the same kind.
+    Returns:
+        (result, rotation, distortions): the winner, its rotation, and the final-map
+        distortion of every run (the first run's first).
+    """
+    best, best_R = first, alignment.rotation
+    values = [alignment.distortion(first.p2p)]
+    for R in alignment.runners_up:
+        result = run(R)
+        values.append(alignment.distortion(result.p2p))
+        if values[-1] < min(values[:-1]):
+            best, best_R = result, R
+    return best, best_R, values
 
 
 def rotation_angle_deg(A: np.ndarray, B: np.ndarray) -> float:

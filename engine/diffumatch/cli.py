@@ -25,6 +25,8 @@ def _settings(args):
         s.prior_path = args.prior
     s.align = args.align
     s.mirror_check = not getattr(args, "no_mirror_check", False)
+    if getattr(args, "align_race_ratio", None) is not None:
+        s.align_race_ratio = args.align_race_ratio
     if getattr(args, "mask_estimator", None):
         s.mask_estimator = args.mask_estimator
     for item in getattr(args, "zs", None) or []:
@@ -256,6 +258,10 @@ def build_parser() -> argparse.ArgumentParser:
                         help="full-mode (zero-shot) setting, e.g. iterations=100, losses=proper, net.width=64")
         sp.add_argument("--align", default=align_default, choices=["auto", "none"],
                         help=f"rigid pre-alignment of the source (default {align_default})")
+        sp.add_argument("--align-race-ratio", type=float, default=None, metavar="R",
+                        help="full mode with --align auto: also run to the end the candidate rotation whose "
+                             "probe map is within R of the best one's distortion, keep the less distorted "
+                             "final map (default 1.5; 0 turns it off)")
         sp.add_argument("--no-mirror-check", action="store_true",
                         help="keep a mirrored (orientation-reversing) map as the method returns it")
 

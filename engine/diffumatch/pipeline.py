@@ -56,6 +56,7 @@ class MatchSettings:
     zero_shot: "ZeroShotSettings" = field(default_factory=lambda: _zero_shot_defaults())
     align: str = "none"            # "auto": estimate a rigid source rotation first (align.py)
     align_probe_steps: int = 10    # full mode: choose the rotation by short runs of this many steps (0: cheap score)
+    align_race_ratio: float = 1.5  # full mode: also run to the end the candidate whose probe came this close (0: off)
     mirror_check: bool = True      # replace a clearly mirrored map by its composition with the source's symmetry
     net: FeatureNetSettings = field(default_factory=FeatureNetSettings)
     seed: int = 0
@@ -78,6 +79,8 @@ class Correspondence:
             the source's symmetry (``MatchSettings.mirror_check``, align.unmirror).
         snapshots: full mode only, for analysis: step -> {"raw", "masked"} (k, k) maps of the
             descriptors after that many optimisation steps (ZeroShotSettings.snapshots + last).
+        align_race: full mode with alignment only: the final-map distortions of the runs from
+            the chosen candidate and its close runners-up (align.race_runners_up), if any ran.
     """
 
     p2p: np.ndarray
@@ -89,6 +92,7 @@ class Correspondence:
     orientation: float = float("nan")
     mirror_fixed: bool = False
     snapshots: dict = field(default_factory=dict)
+    align_race: list = field(default_factory=list)
 
 
 def shape_coefficients(net, shape: PreparedShape, k: int, device, rotation: np.ndarray | None = None) -> torch.Tensor:
@@ -263,7 +267,7 @@ def match(source: PreparedShape, target: PreparedShape, method: str = "ini-zoomo
             prior = load_prior(settings.prior_path, settings.device)
         if settings.align not in ("auto", "none"):
             raise ValueError(f"align must be 'auto' or 'none', not '{settings.align}'")
-        rotation, t_align = source_rotation, 0.0
+        rotation, t_align, alignment = source_rotation, 0.0, None
         if rotation is None and settings.align == "auto":
             from .align import estimate_rotation
 
@@ -275,8 +279,9 @@ def match(source: PreparedShape, target: PreparedShape, method: str = "ini-zoomo
                     if progress:
                         progress(f"aligning, candidate {i}/{n}", 0.1 * i / n)
 
-                rotation = probe_rotation(source, target, prior, settings, settings.align_probe_steps, probe_progress,
-                                          should_cancel).rotation
+                alignment = probe_rotation(source, target, prior, settings, settings.align_probe_steps,
+                                           probe_progress, should_cancel, race_ratio=settings.align_race_ratio)
+                rotation = alignment.rotation
             else:
                 kind = "diffmask" if method == "diffumatch" else method[len("ini-zoomout-"):]
                 rotation = estimate_rotation(source, target, settings=settings, prior=prior, mask_kind=kind,
@@ -286,6 +291,15 @@ def match(source: PreparedShape, target: PreparedShape, method: str = "ini-zoomo
                 progress("align", 0.1)
         if method == "diffumatch":
             out = zero_shot(source, target, settings, prior, progress, should_cancel, rotation)
+            if alignment is not None and alignment.runners_up:
+                from .align import race_runners_up
+
+                t1 = time.perf_counter()
+                first_timings = out.timings
+                out, rotation, race = race_runners_up(
+                    out, alignment, lambda R: zero_shot(source, target, settings, prior, progress, should_cancel, R))
+                out.timings = {**first_timings, "align_race": time.perf_counter() - t1}
+                out.align_race = race
         else:
             out = ini_zoomout(source, target, method[len("ini-zoomout-"):], settings, progress, should_cancel,
                               prior, rotation)
