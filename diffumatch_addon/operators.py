@@ -30,6 +30,8 @@ def orientation_notes(final: dict) -> list:
     notes = []
     if final.get("rotation_deg", 0.0) >= 1.0:
         notes.append(f"source turned {final['rotation_deg']:.0f} deg")
+    if final.get("align_race_changed"):
+        notes.append("runner-up orientation won")
     if final.get("mirror_fixed"):
         notes.append("mirrored map corrected")
     elif final.get("mirrored"):

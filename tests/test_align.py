@@ -110,6 +110,26 @@ def test_probe_runs_pick_the_rotation_of_a_rotated_copy(small_creature):
     assert all(np.allclose(Q @ Q.T, np.eye(3), atol=1e-6) for Q in raced.runners_up)
 
 
+def test_full_mode_match_races_the_runner_up(small_creature):
+    from diffumatch.diffusionnet import FeatureNetSettings
+    from diffumatch.pipeline import MatchSettings, match
+    from diffumatch.zeroshot import ZeroShotSettings
+
+    v, f = _elongated(small_creature)
+    R = Rotation.from_euler("xyz", [50, -120, 25], degrees=True).as_matrix()
+    src, tgt = prepare_shape(v, f, k=60), prepare_shape(v @ R.T, f, k=60)
+    zs = ZeroShotSettings(iterations=2, net=FeatureNetSettings(k_eig=60))
+    stages = []
+    out = match(src, tgt, "diffumatch", MatchSettings(zero_shot=zs, align="auto", align_race_ratio=np.inf),
+                progress=lambda s, fr: stages.append((s, fr)))
+    assert len(out.align_race) == 2 and "align_race" in out.timings  # the winner's run and one runner-up
+    assert any(s.startswith("runner-up orientation: optimising") for s, _ in stages)
+    fractions = [fr for s, fr in stages if s.startswith(("optimising", "runner-up"))]
+    assert fractions == sorted(fractions)  # the two runs share the bar
+    off = match(src, tgt, "diffumatch", MatchSettings(zero_shot=zs, align="auto", align_race_ratio=0.0))
+    assert off.align_race == []
+
+
 def test_the_race_keeps_the_least_distorted_final_map(small_creature):
     from types import SimpleNamespace
 

@@ -118,6 +118,12 @@ def test_addon_modes_resolve_to_pipeline_methods():
     assert resolve_method("ini-zoomout-diffmask") == "ini-zoomout-diffmask"
 
 
+def test_service_rejects_a_negative_zoomout_sample_count(tmp_path):
+    job, _, _ = write_job(str(tmp_path), zoomout_samples=-5)
+    r, lines = run_service(job)
+    assert r.returncode == 2 and "zoomout_samples" in lines[-1]["error"] and lines[-1]["kind"] == "bad_input"
+
+
 def test_service_rejects_other_job_formats(tmp_path):
     job, _, _ = write_job(str(tmp_path), format=99)
     r, lines = run_service(job)

@@ -290,14 +290,23 @@ def match(source: PreparedShape, target: PreparedShape, method: str = "ini-zoomo
             if progress:
                 progress("align", 0.1)
         if method == "diffumatch":
-            out = zero_shot(source, target, settings, prior, progress, should_cancel, rotation)
-            if alignment is not None and alignment.runners_up:
+            runners_up = alignment.runners_up if alignment is not None else []
+
+            def run_progress(k):  # the runs share the bar: run k of 1 + len(runners_up)
+                def report(stage, frac):
+                    if progress:
+                        progress(stage if k == 0 else f"runner-up orientation: {stage}",
+                                 (k + frac) / (1 + len(runners_up)))
+                return report
+
+            out = zero_shot(source, target, settings, prior, run_progress(0), should_cancel, rotation)
+            if runners_up:
                 from .align import race_runners_up
 
-                t1 = time.perf_counter()
-                first_timings = out.timings
+                t1, first_timings, runs = time.perf_counter(), out.timings, iter(range(1, 1 + len(runners_up)))
                 out, rotation, race = race_runners_up(
-                    out, alignment, lambda R: zero_shot(source, target, settings, prior, progress, should_cancel, R))
+                    out, alignment,
+                    lambda R: zero_shot(source, target, settings, prior, run_progress(next(runs)), should_cancel, R))
                 out.timings = {**first_timings, "align_race": time.perf_counter() - t1}
                 out.align_race = race
         else:

@@ -16,6 +16,8 @@ Job file (JSON; paths relative to the job file's folder)::
      "iterations": 50,                    # full mode: zero-shot optimisation steps (optional)
      "align": "auto" | "none",            # rigid pre-alignment of the source (optional, default none)
      "mirror_check": true,                # replace a mirrored map (optional, default true)
+     "zoomout_samples": 1500,             # ZoomOut's intermediate maps on this many target samples
+                                          # (optional, default ZOOMOUT_SAMPLES; 0: exact)
      "transfer": {"uv": true, "color": "POINT" | "CORNER" | null, "vertex_groups": ["Arm", ...]},
      "arap": {"enabled": true, "iterations": 20}}
 
@@ -229,6 +231,11 @@ def resolve_method(mode: str) -> str:
 # ------------------------------------------------------------------ the job
 
 
+# The add-on's meshes reach the engine as proxies of up to 10k vertices, where exact ZoomOut
+# is the slowest stage: on 12.5k-vertex SCAPE_fullres pairs 1500 samples match in a sixth of
+# the time at the same error (docs/BENCHMARKS.md, "Sampled ZoomOut at 12.5k vertices").
+ZOOMOUT_SAMPLES = 1500
+
 STAGE_NAMES = {"proxies": "Preparing shapes", "match": "Matching", "lift": "Refining the map",
                "descriptors": "Matching: descriptors", "zoomout": "Matching: ZoomOut"}
 
@@ -251,6 +258,9 @@ def run_job(job: dict, progress: Progress) -> dict:
         settings.zero_shot.iterations = int(job["iterations"])
     settings.align = str(job.get("align") or "none")
     settings.mirror_check = bool(job.get("mirror_check", True))
+    settings.zoomout_samples = int(job.get("zoomout_samples", ZOOMOUT_SAMPLES))
+    if settings.zoomout_samples < 0:
+        raise ServiceError("zoomout_samples must be 0 (exact) or a sample count", "bad_input")
     if settings.align not in ("auto", "none"):
         raise ServiceError(f"align must be 'auto' or 'none', not '{settings.align}'", "bad_input")
 
@@ -282,6 +292,8 @@ def run_job(job: dict, progress: Progress) -> dict:
             "rotation_deg": round(rotation_angle_deg(corr.rotation, np.eye(3)), 1),
             "orientation": round(float(corr.orientation), 3) if np.isfinite(corr.orientation) else None,
             "mirror_fixed": bool(corr.mirror_fixed),
+            # full mode: a close runner-up orientation was run to the end and won (align.race_runners_up)
+            "align_race_changed": bool(corr.align_race) and int(np.argmin(corr.align_race)) != 0,
             "mirrored": bool(np.isfinite(corr.orientation) and corr.orientation < MIRROR_THRESHOLD),
             "timings": {k: round(float(v), 3) for k, v in lm.timings.items()},
             "outputs": sorted(k for k in results if k != "method")}

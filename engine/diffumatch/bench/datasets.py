@@ -4,11 +4,12 @@ from __future__ import annotations
 import itertools
 import os
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 SHAPE_EXTS = (".off", ".ply", ".obj")
+REGISTERED_LANDMARKS = 1000  # landmarks of a registered set (same connectivity, no .vts files)
 
 # data README: FAUST test = 080-099; TOSCA = ordered pairs within cat and dog
 DEFAULT_PROTOCOLS = {
@@ -31,11 +32,16 @@ class Dataset:
     Attributes:
         root: the data folder; name: its base name (e.g. 'FAUST_r').
         shapes: shape name -> mesh file path (sorted by name).
+        registered_landmarks: for a set without ``correspondences/`` whose shapes all have
+            the same vertex count (the data README's SCAPE_fullres and FAUST_registrations:
+            vertex i <-> vertex i), (L,) the landmark vertices every shape shares:
+            ``REGISTERED_LANDMARKS`` farthest-point samples of the first shape; else None.
     """
 
     root: str
     name: str
     shapes: dict
+    registered_landmarks: np.ndarray | None = field(default=None, compare=False)
 
     @classmethod
     def from_folder(cls, root: str) -> "Dataset":
@@ -50,16 +56,27 @@ class Dataset:
                 shapes[stem] = os.path.join(folder, f)
         if not shapes:
             raise FileNotFoundError(f"no .off/.ply/.obj files in {folder}")
-        return cls(root, os.path.basename(root.rstrip("/")), shapes)
+        landmarks = None
+        if not os.path.isdir(os.path.join(root, "correspondences")):
+            from ..mesh import farthest_point_samples, load_mesh
+
+            verts = [load_mesh(p)[0] for p in shapes.values()]
+            if len({len(v) for v in verts}) == 1:
+                landmarks = np.sort(farthest_point_samples(verts[0], min(REGISTERED_LANDMARKS, len(verts[0]))))
+        return cls(root, os.path.basename(root.rstrip("/")), shapes, landmarks)
 
     def vts(self, name: str) -> np.ndarray:
         """(L,) 0-based landmark vertex indices of shape ``name``."""
+        if self.registered_landmarks is not None:
+            return self.registered_landmarks
         path = os.path.join(self.root, "correspondences", name + ".vts")
         if not os.path.exists(path):
             raise FileNotFoundError(f"no ground truth for {name}: {path}")
         return np.loadtxt(path, dtype=np.int64).reshape(-1) - 1
 
     def has_ground_truth(self, name: str) -> bool:
+        if self.registered_landmarks is not None:
+            return True
         return os.path.exists(os.path.join(self.root, "correspondences", name + ".vts"))
 
 
