@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 from scipy.spatial.transform import Rotation
 
 from diffumatch import prepare_shape
@@ -130,7 +131,7 @@ def test_full_mode_match_races_the_runner_up(small_creature):
     assert off.align_race == []
 
 
-def test_the_race_keeps_the_least_distorted_final_map(small_creature):
+def test_the_race_judges_the_final_maps(small_creature):
     from types import SimpleNamespace
 
     from scipy.spatial import cKDTree
@@ -141,13 +142,20 @@ def test_the_race_keeps_the_least_distorted_final_map(small_creature):
     src, tgt = prepare_shape(v, f, k=60), prepare_shape(v, f, k=60)
     w, axes = np.linalg.eigh(np.cov(src.verts.T))
     turn = Rotation.from_rotvec(np.pi * axes[:, 0]).as_matrix()
-    swapped = cKDTree(src.verts).query(src.verts @ turn.T)[1]
-    maps = {0: swapped, 1: np.arange(len(v))}  # the winner's run is head <-> tail, the runner-up's right
+    swapped = cKDTree(src.verts).query(src.verts @ turn.T)[1]  # head <-> tail
+    flip = np.eye(3) - 2.0 * np.outer(axes[:, 1], axes[:, 1])
+    mirrored = cKDTree(src.verts).query(src.verts @ flip.T)[1]  # reflected through a principal plane
+    right = SimpleNamespace(p2p=np.arange(len(v)))
     al = Alignment(np.eye(3), 0.1, [0.1, 0.11], 2, [turn], MapDistortion(src, tgt, n_samples=100))
-    best, R, values = race_runners_up(SimpleNamespace(p2p=maps[0]), al, lambda Q: SimpleNamespace(p2p=maps[1]))
-    assert np.array_equal(best.p2p, maps[1]) and np.allclose(R, turn)
-    assert values[1] < 1e-6 < values[0]
-
+    # the first run ends head <-> tail, the runner-up's is right: the distortion tells them apart
+    winner, runs = race_runners_up(SimpleNamespace(p2p=swapped), al, lambda Q: right, src, tgt, by="distortion")
+    assert winner == 1 and np.allclose(runs[1]["rotation"], turn) and runs[1]["result"] is right
+    assert runs[1]["distortion"] < 1e-6 < runs[0]["distortion"]
+    # a mirrored first run loses on orientation, whatever its distortion
+    winner, runs = race_runners_up(SimpleNamespace(p2p=mirrored), al, lambda Q: right, src, tgt)
+    assert winner == 1 and runs[0]["orientation"] < 0 < runs[1]["orientation"]
+    with pytest.raises(ValueError, match="criterion"):
+        race_runners_up(right, al, lambda Q: right, src, tgt, by="luck")
 
 def test_distortion_tells_an_isometry_from_a_front_back_swap(small_creature):
     from scipy.spatial import cKDTree

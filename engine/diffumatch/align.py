@@ -29,8 +29,8 @@ same distortion (its relative properness ``L_proper / ||C_raw||^2`` did this bef
 picked a front/back swap on 2 of the first 10 SCAPE_a pairs that the distortion gets right);
 when the cheap maps find no plausible candidate good, the two best others are probed too.
 Ten probe steps can rank a head/tail swap of an animal first, so a runner-up whose probe
-came close is run to the end as well and the less distorted final map wins
-(:func:`race_runners_up`, ``MatchSettings.align_race_ratio``).
+came close is run to the end as well, and the final map that best preserves orientation wins
+(:func:`race_runners_up`, ``MatchSettings.align_race_ratio`` and ``align_race_by``).
 
 :func:`orientation_score` tells an orientation-preserving map (> 0) from a mirrored
 one (< 0) by the sign of mapped triangle normals against the source's normals. A map
@@ -185,24 +185,39 @@ def probe_rotation(source: PreparedShape, target: PreparedShape, prior, settings
     return Alignment(refined(best), scores[best], scores, len(cands), [refined(i) for i in close], distortion)
 
 
-def race_runners_up(first, alignment: Alignment, run):
-    """Run the full method from each of ``alignment.runners_up`` and keep the least distorted.
+RACE_CRITERIA = ("orientation", "distortion")
+
+
+def race_runners_up(first, alignment: Alignment, run, source: PreparedShape, target: PreparedShape,
+                    by: str = "orientation") -> tuple[int, list]:
+    """Run the full method from each of ``alignment.runners_up`` and judge the final maps.
+
+    ``by="orientation"`` keeps the map with the highest :func:`orientation_score`: a run from
+    a wrong rigid orientation ends in a map that folds parts of the surface over (TOSCA_r
+    cat1 -> cat6, rotated: 0.372 against 0.622 for the right run). ``by="distortion"`` keeps
+    the least distorted map, which cannot tell a person's front/back swap from the right
+    map (SCAPE_a mesh053 -> mesh054: 0.0653 against 0.0626; docs/BENCHMARKS.md).
 
     Args:
         first: the result (with a ``p2p`` (n_T,) attribute) of the run from ``alignment.rotation``.
         run: ``run(rotation) -> result`` of the same kind.
     Returns:
-        (result, rotation, distortions): the winner, its rotation, and the final-map
-        distortion of every run (the first run's first).
+        (winner, runs): the index of the kept run, and per run (the first run's first) a dict
+        with its ``rotation`` (3, 3), ``result``, final-map ``distortion`` and ``orientation``.
     """
-    best, best_R = first, alignment.rotation
-    values = [alignment.distortion(first.p2p)]
-    for R in alignment.runners_up:
-        result = run(R)
-        values.append(alignment.distortion(result.p2p))
-        if values[-1] < min(values[:-1]):
-            best, best_R = result, R
-    return best, best_R, values
+    if by not in RACE_CRITERIA:
+        raise ValueError(f"race criterion must be one of {', '.join(RACE_CRITERIA)}, not '{by}'")
+
+    def judged(R, result):
+        return {"rotation": R, "result": result, "distortion": alignment.distortion(result.p2p),
+                "orientation": orientation_score(source, target, result.p2p)}
+
+    runs = [judged(alignment.rotation, first)] + [judged(R, run(R)) for R in alignment.runners_up]
+    if by == "orientation":
+        winner = int(np.argmax([r["orientation"] for r in runs]))
+    else:
+        winner = int(np.argmin([r["distortion"] for r in runs]))
+    return winner, runs
 
 
 def rotation_angle_deg(A: np.ndarray, B: np.ndarray) -> float:

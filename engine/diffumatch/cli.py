@@ -27,6 +27,8 @@ def _settings(args):
     s.mirror_check = not getattr(args, "no_mirror_check", False)
     if getattr(args, "align_race_ratio", None) is not None:
         s.align_race_ratio = args.align_race_ratio
+    if getattr(args, "align_race_by", None):
+        s.align_race_by = args.align_race_by
     if getattr(args, "mask_estimator", None):
         s.mask_estimator = args.mask_estimator
     for item in getattr(args, "zs", None) or []:
@@ -260,8 +262,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help=f"rigid pre-alignment of the source (default {align_default})")
         sp.add_argument("--align-race-ratio", type=float, default=None, metavar="R",
                         help="full mode with --align auto: also run to the end the candidate rotation whose "
-                             "probe map is within R of the best one's distortion, keep the less distorted "
-                             "final map (default 1.5; 0 turns it off)")
+                             "probe map is within R of the best one's distortion (default 1.5; 0 turns it off)")
+        sp.add_argument("--align-race-by", default=None, choices=["orientation", "distortion"],
+                        help="how the race judges the final maps (default orientation)")
         sp.add_argument("--no-mirror-check", action="store_true",
                         help="keep a mirrored (orientation-reversing) map as the method returns it")
 

@@ -57,6 +57,7 @@ class MatchSettings:
     align: str = "none"            # "auto": estimate a rigid source rotation first (align.py)
     align_probe_steps: int = 10    # full mode: choose the rotation by short runs of this many steps (0: cheap score)
     align_race_ratio: float = 1.5  # full mode: also run to the end the candidate whose probe came this close (0: off)
+    align_race_by: str = "orientation"  # how the race judges the final maps (align.race_runners_up)
     mirror_check: bool = True      # replace a clearly mirrored map by its composition with the source's symmetry
     net: FeatureNetSettings = field(default_factory=FeatureNetSettings)
     seed: int = 0
@@ -79,8 +80,10 @@ class Correspondence:
             the source's symmetry (``MatchSettings.mirror_check``, align.unmirror).
         snapshots: full mode only, for analysis: step -> {"raw", "masked"} (k, k) maps of the
             descriptors after that many optimisation steps (ZeroShotSettings.snapshots + last).
-        align_race: full mode with alignment only: the final-map distortions of the runs from
-            the chosen candidate and its close runners-up (align.race_runners_up), if any ran.
+        align_race: full mode with alignment only, if a close runner-up orientation was run to
+            the end (align.race_runners_up): per run, the first's first, a dict with its final
+            map ``p2p`` (n_T,), its ``distortion`` and ``orientation``; align_race_winner: the
+            index of the run kept.
     """
 
     p2p: np.ndarray
@@ -93,6 +96,7 @@ class Correspondence:
     mirror_fixed: bool = False
     snapshots: dict = field(default_factory=dict)
     align_race: list = field(default_factory=list)
+    align_race_winner: int = 0
 
 
 def shape_coefficients(net, shape: PreparedShape, k: int, device, rotation: np.ndarray | None = None) -> torch.Tensor:
@@ -304,11 +308,15 @@ def match(source: PreparedShape, target: PreparedShape, method: str = "ini-zoomo
                 from .align import race_runners_up
 
                 t1, first_timings, runs = time.perf_counter(), out.timings, iter(range(1, 1 + len(runners_up)))
-                out, rotation, race = race_runners_up(
+                winner, race = race_runners_up(
                     out, alignment,
-                    lambda R: zero_shot(source, target, settings, prior, run_progress(next(runs)), should_cancel, R))
+                    lambda R: zero_shot(source, target, settings, prior, run_progress(next(runs)), should_cancel, R),
+                    source, target, settings.align_race_by)
+                out, rotation = race[winner]["result"], race[winner]["rotation"]
                 out.timings = {**first_timings, "align_race": time.perf_counter() - t1}
-                out.align_race = race
+                out.align_race = [{"distortion": r["distortion"], "orientation": r["orientation"],
+                                   "p2p": r["result"].p2p} for r in race]
+                out.align_race_winner = winner
         else:
             out = ini_zoomout(source, target, method[len("ini-zoomout-"):], settings, progress, should_cancel,
                               prior, rotation)

@@ -293,7 +293,7 @@ def run_job(job: dict, progress: Progress) -> dict:
             "orientation": round(float(corr.orientation), 3) if np.isfinite(corr.orientation) else None,
             "mirror_fixed": bool(corr.mirror_fixed),
             # full mode: a close runner-up orientation was run to the end and won (align.race_runners_up)
-            "align_race_changed": bool(corr.align_race) and int(np.argmin(corr.align_race)) != 0,
+            "align_race_changed": corr.align_race_winner != 0,
             "mirrored": bool(np.isfinite(corr.orientation) and corr.orientation < MIRROR_THRESHOLD),
             "timings": {k: round(float(v), 3) for k, v in lm.timings.items()},
             "outputs": sorted(k for k in results if k != "method")}

@@ -192,7 +192,11 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
                    "orientation": corr.orientation, "mirror_fixed": corr.mirror_fixed,
                    **({"align_error_deg": round(alignment_error_deg(corr.rotation, S, T, vts_s, vts_t), 2)}
                       if settings.align == "auto" and not gt_align else {}),
-                   **({"align_race": [round(v, 4) for v in corr.align_race]} if corr.align_race else {}),
+                   **({"align_race": [{"distortion": round(r["distortion"], 4),
+                                       "orientation": round(r["orientation"], 4),
+                                       "error_x100": round(float(landmark_errors(r["p2p"]).mean() * 100), 4)}
+                                      for r in corr.align_race],
+                       "align_race_winner": corr.align_race_winner} if corr.align_race else {}),
                    **probe,
                    "timings": {k: round(v, 4) for k, v in corr.timings.items()},
                    "pck": pck_curve(errs, PCK_THRESHOLDS).round(4).tolist()}
@@ -227,10 +231,10 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
         summary["align_wrong_pairs"] = int(sum(a > 30 for a in align_errs))
         summary["align_median_error_deg"] = float(np.median(align_errs))
         summary["median_align_seconds"] = float(np.median([r["timings"].get("align", np.nan) for r in records]))
-    races = [r["align_race"] for r in records if "align_race" in r]
+    races = [r for r in records if "align_race" in r]
     if races:  # full mode: pairs whose close runner-up was run to the end, and how often it won
         summary["align_raced_pairs"] = len(races)
-        summary["align_race_changed_pairs"] = int(sum(int(np.argmin(v)) != 0 for v in races))
+        summary["align_race_changed_pairs"] = int(sum(r.get("align_race_winner", 0) != 0 for r in records))
     if snap_keys:
         summary["snapshot_mean_error_x100"] = {k: float(np.mean([r["snapshots"][k] for r in records
                                                                  if k in r.get("snapshots", {})])) for k in snap_keys}
