@@ -138,8 +138,8 @@ def probe_rotation(source: PreparedShape, target: PreparedShape, prior, settings
     degrees (then the map is too poor to trust).
 
     Ten steps do not always tell a head/tail swap of an animal from the right candidate
-    (TOSCA_r cat1 -> cat6: probe distortions 0.238 wrong, 0.263 right; after the full run
-    0.146 against 0.105). So the candidates whose probe distortion is within ``race_ratio``
+    (TOSCA_r cat1 -> cat6, rotated: the swap wins the probes; after the full runs its map's
+    distortion is 0.146 against 0.105). So the candidates whose probe distortion is within ``race_ratio``
     of the winner's (at most ``n_race`` in all, winner included) come back as
     ``runners_up``, for the caller to run to the end and judge by their final maps
     (:func:`race_runners_up`).
@@ -196,7 +196,8 @@ def race_runners_up(first, alignment: Alignment, run, source: PreparedShape, tar
     a wrong rigid orientation ends in a map that folds parts of the surface over (TOSCA_r
     cat1 -> cat6, rotated: 0.372 against 0.622 for the right run). ``by="distortion"`` keeps
     the least distorted map, which cannot tell a person's front/back swap from the right
-    map (SCAPE_a mesh053 -> mesh054: 0.0653 against 0.0626; docs/BENCHMARKS.md).
+    map (FAUST_r 080 -> 092: 0.1433 swapped against 0.1432 right; docs/BENCHMARKS.md,
+    "Racing the runner-up"). Neither criterion is right on every pair.
 
     Args:
         first: the result (with a ``p2p`` (n_T,) attribute) of the run from ``alignment.rotation``.
