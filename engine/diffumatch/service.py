@@ -232,8 +232,8 @@ def resolve_method(mode: str) -> str:
 
 
 # The add-on's meshes reach the engine as proxies of up to 10k vertices, where exact ZoomOut
-# is the slowest stage: on 12.5k-vertex SCAPE_fullres pairs 1500 samples match in a sixth of
-# the time at the same error (docs/BENCHMARKS.md, "Sampled ZoomOut at 12.5k vertices").
+# is the slowest stage: on 12.5k-vertex SCAPE_fullres pairs 1500 samples cut it to a sixth of
+# its time at the same error (docs/BENCHMARKS.md, "Sampled ZoomOut at 12.5k vertices").
 ZOOMOUT_SAMPLES = 1500
 
 STAGE_NAMES = {"proxies": "Preparing shapes", "match": "Matching", "lift": "Refining the map",
