@@ -148,14 +148,15 @@ def test_the_race_judges_the_final_maps(small_creature):
     right = SimpleNamespace(p2p=np.arange(len(v)))
     al = Alignment(np.eye(3), 0.1, [0.1, 0.11], 2, [turn], MapDistortion(src, tgt, n_samples=100))
     # the first run ends head <-> tail, the runner-up's is right: the distortion tells them apart
-    winner, runs = race_runners_up(SimpleNamespace(p2p=swapped), al, lambda Q: right, src, tgt, by="distortion")
+    winner, runs = race_runners_up(SimpleNamespace(p2p=swapped), al, lambda k, Q: right, src, tgt, by="distortion")
     assert winner == 1 and np.allclose(runs[1]["rotation"], turn) and runs[1]["result"] is right
     assert runs[1]["distortion"] < 1e-6 < runs[0]["distortion"]
     # a mirrored first run loses on orientation, whatever its distortion
-    winner, runs = race_runners_up(SimpleNamespace(p2p=mirrored), al, lambda Q: right, src, tgt)
+    winner, runs = race_runners_up(SimpleNamespace(p2p=mirrored), al, lambda k, Q: right, src, tgt)
     assert winner == 1 and runs[0]["orientation"] < 0 < runs[1]["orientation"]
     with pytest.raises(ValueError, match="criterion"):
-        race_runners_up(right, al, lambda Q: right, src, tgt, by="luck")
+        race_runners_up(right, al, lambda k, Q: right, src, tgt, by="luck")
+
 
 def test_distortion_tells_an_isometry_from_a_front_back_swap(small_creature):
     from scipy.spatial import cKDTree

@@ -176,6 +176,7 @@ def test_a_registered_set_without_vts_files_gets_shared_landmarks(tmp_path, smal
     """SCAPE_fullres-style sets (vertex i <-> vertex i, no correspondences/): every shape shares
     one landmark set, so the identity is the ground truth and scores 0."""
     from diffumatch.bench.datasets import Dataset
+    from diffumatch.pipeline import Correspondence
     from diffumatch.spectral import prepare_file
 
     v, f = small_creature
@@ -187,11 +188,9 @@ def test_a_registered_set_without_vts_files_gets_shared_landmarks(tmp_path, smal
     assert ds.has_ground_truth("pose2") and np.array_equal(lm, ds.vts("pose2"))
     assert len(lm) == min(1000, len(v)) == len(np.unique(lm))
     S, T = prepare_file(ds.shapes["pose0"]), prepare_file(ds.shapes["pose1"])
-    from diffumatch.pipeline import Correspondence
-
     ident = Correspondence(np.arange(T.n_verts), np.zeros((0, 0)), np.zeros((0, 0)), "identity")
     errs = geodesic_errors(p2p_on_input_meshes(ident, S, T), lm, ds.vts("pose1"), geodesic_table(ds.shapes["pose0"], lm))
     assert errs.max() < 1e-6
-    # a set with correspondences/ or with shapes of different sizes has no shared landmarks
+    # a set whose shapes differ in vertex count has no shared landmarks
     save_off(tmp_path / "shapes" / "other.off", v[:-1], np.asarray(f)[np.all(np.asarray(f) < len(v) - 1, axis=1)])
     assert Dataset.from_folder(str(tmp_path)).registered_landmarks is None

@@ -201,7 +201,7 @@ def race_runners_up(first, alignment: Alignment, run, source: PreparedShape, tar
 
     Args:
         first: the result (with a ``p2p`` (n_T,) attribute) of the run from ``alignment.rotation``.
-        run: ``run(rotation) -> result`` of the same kind.
+        run: ``run(k, rotation) -> result`` of the same kind, for runner-up k = 1, 2, ...
     Returns:
         (winner, runs): the index of the kept run, and per run (the first run's first) a dict
         with its ``rotation`` (3, 3), ``result``, final-map ``distortion`` and ``orientation``.
@@ -213,7 +213,8 @@ def race_runners_up(first, alignment: Alignment, run, source: PreparedShape, tar
         return {"rotation": R, "result": result, "distortion": alignment.distortion(result.p2p),
                 "orientation": orientation_score(source, target, result.p2p)}
 
-    runs = [judged(alignment.rotation, first)] + [judged(R, run(R)) for R in alignment.runners_up]
+    runs = [judged(alignment.rotation, first)]
+    runs += [judged(R, run(k, R)) for k, R in enumerate(alignment.runners_up, 1)]
     if by == "orientation":
         winner = int(np.argmax([r["orientation"] for r in runs]))
     else:

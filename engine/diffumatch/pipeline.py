@@ -307,10 +307,10 @@ def match(source: PreparedShape, target: PreparedShape, method: str = "ini-zoomo
             if runners_up:
                 from .align import race_runners_up
 
-                t1, first_timings, runs = time.perf_counter(), out.timings, iter(range(1, 1 + len(runners_up)))
+                t1, first_timings = time.perf_counter(), out.timings
                 winner, race = race_runners_up(
                     out, alignment,
-                    lambda R: zero_shot(source, target, settings, prior, run_progress(next(runs)), should_cancel, R),
+                    lambda k, R: zero_shot(source, target, settings, prior, run_progress(k), should_cancel, R),
                     source, target, settings.align_race_by)
                 out, rotation = race[winner]["result"], race[winner]["rotation"]
                 out.timings = {**first_timings, "align_race": time.perf_counter() - t1}

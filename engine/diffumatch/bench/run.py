@@ -234,7 +234,7 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
     races = [r for r in records if "align_race" in r]
     if races:  # full mode: pairs whose close runner-up was run to the end, and how often it won
         summary["align_raced_pairs"] = len(races)
-        summary["align_race_changed_pairs"] = int(sum(r.get("align_race_winner", 0) != 0 for r in records))
+        summary["align_race_changed_pairs"] = int(sum(r.get("align_race_winner", 0) != 0 for r in races))
     if snap_keys:
         summary["snapshot_mean_error_x100"] = {k: float(np.mean([r["snapshots"][k] for r in records
                                                                  if k in r.get("snapshots", {})])) for k in snap_keys}
