@@ -154,6 +154,10 @@ def test_the_race_judges_the_final_maps(small_creature):
     # a mirrored first run loses on orientation, whatever its distortion
     winner, runs = race_runners_up(SimpleNamespace(p2p=mirrored), al, lambda k, Q: right, src, tgt)
     assert winner == 1 and runs[0]["orientation"] < 0 < runs[1]["orientation"]
+    # a map that folds one half of the shape onto the other reaches only that half of the source
+    folded = np.where(src.verts @ axes[:, 1] > 0, np.arange(len(v)), mirrored)
+    winner, runs = race_runners_up(SimpleNamespace(p2p=folded), al, lambda k, Q: right, src, tgt, by="coverage")
+    assert winner == 1 and runs[0]["coverage"] < 0.7 and runs[1]["coverage"] == pytest.approx(1.0)
     with pytest.raises(ValueError, match="criterion"):
         race_runners_up(right, al, lambda k, Q: right, src, tgt, by="luck")
 

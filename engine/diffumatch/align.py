@@ -185,7 +185,17 @@ def probe_rotation(source: PreparedShape, target: PreparedShape, prior, settings
     return Alignment(refined(best), scores[best], scores, len(cands), [refined(i) for i in close], distortion)
 
 
-RACE_CRITERIA = ("orientation", "distortion")
+RACE_CRITERIA = ("orientation", "distortion", "coverage")
+
+
+def map_coverage(source: PreparedShape, p2p: np.ndarray) -> float:
+    """Fraction of the source's area (its vertices' mass) that the target -> source map
+    ``p2p`` (n_T,) reaches. A map from a wrong rigid orientation folds parts of the
+    surface over one another, so some of the source is never reached; a right map of a
+    similar resolution reaches most of it. In [0, 1]; compare only maps into one source."""
+    hit = np.zeros(source.n_verts, dtype=bool)
+    hit[p2p] = True
+    return float(source.mass[hit].sum() / max(float(source.mass.sum()), 1e-30))
 
 
 def race_runners_up(first, alignment: Alignment, run, source: PreparedShape, target: PreparedShape,
@@ -194,31 +204,34 @@ def race_runners_up(first, alignment: Alignment, run, source: PreparedShape, tar
 
     ``by="orientation"`` keeps the map with the highest :func:`orientation_score`: a run from
     a wrong rigid orientation ends in a map that folds parts of the surface over (TOSCA_r
-    cat1 -> cat6, rotated: 0.372 against 0.622 for the right run). ``by="distortion"`` keeps
-    the least distorted map, which cannot tell a person's front/back swap from the right
-    map (FAUST_r 080 -> 092: 0.1433 swapped against 0.1432 right; docs/BENCHMARKS.md,
-    "Racing the runner-up"). Neither criterion is right on every pair.
+    cat1 -> cat6, rotated: 0.372 against 0.622 for the right run). ``by="coverage"`` keeps
+    the map that reaches the most of the source (:func:`map_coverage`), the other side of
+    the same folding. ``by="distortion"`` keeps the least distorted map, which cannot tell a
+    person's front/back swap from the right map (FAUST_r 080 -> 092: 0.1433 swapped against
+    0.1432 right; docs/BENCHMARKS.md, "Racing the runner-up").
 
     Args:
         first: the result (with a ``p2p`` (n_T,) attribute) of the run from ``alignment.rotation``.
         run: ``run(k, rotation) -> result`` of the same kind, for runner-up k = 1, 2, ...
     Returns:
         (winner, runs): the index of the kept run, and per run (the first run's first) a dict
-        with its ``rotation`` (3, 3), ``result``, final-map ``distortion`` and ``orientation``.
+        with its ``rotation`` (3, 3), ``result``, and its final map's ``distortion``,
+        ``orientation`` and ``coverage``.
     """
     if by not in RACE_CRITERIA:
         raise ValueError(f"race criterion must be one of {', '.join(RACE_CRITERIA)}, not '{by}'")
 
     def judged(R, result):
         return {"rotation": R, "result": result, "distortion": alignment.distortion(result.p2p),
-                "orientation": orientation_score(source, target, result.p2p)}
+                "orientation": orientation_score(source, target, result.p2p),
+                "coverage": map_coverage(source, result.p2p)}
 
     runs = [judged(alignment.rotation, first)]
     runs += [judged(R, run(k, R)) for k, R in enumerate(alignment.runners_up, 1)]
-    if by == "orientation":
-        winner = int(np.argmax([r["orientation"] for r in runs]))
-    else:
+    if by == "distortion":
         winner = int(np.argmin([r["distortion"] for r in runs]))
+    else:
+        winner = int(np.argmax([r[by] for r in runs]))
     return winner, runs
 
 

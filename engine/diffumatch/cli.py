@@ -235,8 +235,9 @@ def cmd_demo_meshes(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .align import RACE_CRITERIA
     from .distill import ESTIMATORS
-    from .pipeline import METHODS, MODE_ALIASES
+    from .pipeline import METHODS, MODE_ALIASES, MatchSettings
     from .prior.denoiser import DiTConfig
     from .prior.precond import PRECONDS
     from .prior.train import TrainConfig
@@ -263,8 +264,8 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--align-race-ratio", type=float, default=None, metavar="R",
                         help="full mode with --align auto: also run to the end the candidate rotation whose "
                              "probe map is within R of the best one's distortion (default 1.5; 0 turns it off)")
-        sp.add_argument("--align-race-by", default=None, choices=["orientation", "distortion"],
-                        help="how the race judges the final maps (default orientation)")
+        sp.add_argument("--align-race-by", default=None, choices=list(RACE_CRITERIA),
+                        help="how the race judges the final maps (default %s)" % MatchSettings.align_race_by)
         sp.add_argument("--no-mirror-check", action="store_true",
                         help="keep a mirrored (orientation-reversing) map as the method returns it")
 

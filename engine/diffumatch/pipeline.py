@@ -82,8 +82,8 @@ class Correspondence:
             descriptors after that many optimisation steps (ZeroShotSettings.snapshots + last).
         align_race: full mode with alignment only, if a close runner-up orientation was run to
             the end (align.race_runners_up): per run, the first's first, a dict with its final
-            map ``p2p`` (n_T,), its ``distortion`` and ``orientation``; align_race_winner: the
-            index of the run kept.
+            map ``p2p`` (n_T,), its ``distortion``, ``orientation`` and ``coverage``;
+            align_race_winner: the index of the run kept.
     """
 
     p2p: np.ndarray
@@ -315,7 +315,7 @@ def match(source: PreparedShape, target: PreparedShape, method: str = "ini-zoomo
                 out, rotation = race[winner]["result"], race[winner]["rotation"]
                 out.timings = {**first_timings, "align_race": time.perf_counter() - t1}
                 out.align_race = [{"distortion": r["distortion"], "orientation": r["orientation"],
-                                   "p2p": r["result"].p2p} for r in race]
+                                   "coverage": r["coverage"], "p2p": r["result"].p2p} for r in race]
                 out.align_race_winner = winner
         else:
             out = ini_zoomout(source, target, method[len("ini-zoomout-"):], settings, progress, should_cancel,

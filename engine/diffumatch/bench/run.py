@@ -194,6 +194,7 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
                       if settings.align == "auto" and not gt_align else {}),
                    **({"align_race": [{"distortion": round(r["distortion"], 4),
                                        "orientation": round(r["orientation"], 4),
+                                       "coverage": round(r["coverage"], 4),
                                        "error_x100": round(float(landmark_errors(r["p2p"]).mean() * 100), 4)}
                                       for r in corr.align_race],
                        "align_race_winner": corr.align_race_winner} if corr.align_race else {}),
