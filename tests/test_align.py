@@ -152,7 +152,8 @@ def test_the_race_judges_the_final_maps(small_creature):
     assert winner == 1 and np.allclose(runs[1]["rotation"], turn) and runs[1]["result"] is right
     assert runs[1]["distortion"] < 1e-6 < runs[0]["distortion"]
     # a mirrored first run loses on orientation, whatever its distortion
-    winner, runs = race_runners_up(SimpleNamespace(p2p=mirrored), al, lambda k, Q: right, src, tgt)
+    winner, runs = race_runners_up(SimpleNamespace(p2p=mirrored), al, lambda k, Q: right, src, tgt,
+                                  by="orientation")
     assert winner == 1 and runs[0]["orientation"] < 0 < runs[1]["orientation"]
     # a map that folds one half of the shape onto the other reaches only that half of the source
     folded = np.where(src.verts @ axes[:, 1] > 0, np.arange(len(v)), mirrored)

@@ -29,8 +29,9 @@ same distortion (its relative properness ``L_proper / ||C_raw||^2`` did this bef
 picked a front/back swap on 2 of the first 10 SCAPE_a pairs that the distortion gets right);
 when the cheap maps find no plausible candidate good, the two best others are probed too.
 Ten probe steps can rank a head/tail swap of an animal first, so a runner-up whose probe
-came close is run to the end as well, and the final map that best preserves orientation wins
-(:func:`race_runners_up`, ``MatchSettings.align_race_ratio`` and ``align_race_by``).
+came close is run to the end as well, and the final map that reaches the most of the source
+wins (:func:`race_runners_up`, ``MatchSettings.align_race_ratio`` and ``align_race_by``): a run
+from a wrong orientation folds parts of the surface over one another.
 
 :func:`orientation_score` tells an orientation-preserving map (> 0) from a mirrored
 one (< 0) by the sign of mapped triangle normals against the source's normals. A map
@@ -199,16 +200,19 @@ def map_coverage(source: PreparedShape, p2p: np.ndarray) -> float:
 
 
 def race_runners_up(first, alignment: Alignment, run, source: PreparedShape, target: PreparedShape,
-                    by: str = "orientation") -> tuple[int, list]:
+                    by: str = "coverage") -> tuple[int, list]:
     """Run the full method from each of ``alignment.runners_up`` and judge the final maps.
 
-    ``by="orientation"`` keeps the map with the highest :func:`orientation_score`: a run from
-    a wrong rigid orientation ends in a map that folds parts of the surface over (TOSCA_r
-    cat1 -> cat6, rotated: 0.372 against 0.622 for the right run). ``by="coverage"`` keeps
-    the map that reaches the most of the source (:func:`map_coverage`), the other side of
-    the same folding. ``by="distortion"`` keeps the least distorted map, which cannot tell a
-    person's front/back swap from the right map (FAUST_r 080 -> 092: 0.1433 swapped against
-    0.1432 right; docs/BENCHMARKS.md, "Racing the runner-up").
+    ``by="coverage"`` (the default) keeps the map that reaches the most of the source
+    (:func:`map_coverage`): a run from a wrong rigid orientation folds parts of the surface
+    over one another, so it leaves more of the source unreached (FAUST_r 080 -> 097, a
+    person's front/back swap: 0.7609 swapped against 0.7785 right). ``by="orientation"``
+    keeps the map with the highest :func:`orientation_score`, the sign of the folded
+    triangles; it separates an animal's head/tail swap (TOSCA_r cat1 -> cat6: 0.372 against
+    0.622) but picked the swap on FAUST_r 080 -> 097 (0.684 against 0.642).
+    ``by="distortion"`` keeps the least distorted map, which cannot tell a person's
+    front/back swap from the right map (FAUST_r 080 -> 092: 0.1433 swapped against 0.1432
+    right). Figures: docs/BENCHMARKS.md, "Racing the runner-up".
 
     Args:
         first: the result (with a ``p2p`` (n_T,) attribute) of the run from ``alignment.rotation``.

@@ -57,7 +57,7 @@ class MatchSettings:
     align: str = "none"            # "auto": estimate a rigid source rotation first (align.py)
     align_probe_steps: int = 10    # full mode: choose the rotation by short runs of this many steps (0: cheap score)
     align_race_ratio: float = 1.5  # full mode: also run to the end the candidate whose probe came this close (0: off)
-    align_race_by: str = "orientation"  # how the race judges the final maps (align.race_runners_up)
+    align_race_by: str = "coverage"  # how the race judges the final maps (align.race_runners_up)
     mirror_check: bool = True      # replace a clearly mirrored map by its composition with the source's symmetry
     net: FeatureNetSettings = field(default_factory=FeatureNetSettings)
     seed: int = 0
