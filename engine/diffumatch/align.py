@@ -200,10 +200,11 @@ def map_coverage(source: PreparedShape, p2p: np.ndarray) -> float:
 
 
 def race_runners_up(first, alignment: Alignment, run, source: PreparedShape, target: PreparedShape,
-                    by: str = "coverage") -> tuple[int, list]:
+                    *, by: str) -> tuple[int, list]:
     """Run the full method from each of ``alignment.runners_up`` and judge the final maps.
 
-    ``by="coverage"`` (the default) keeps the map that reaches the most of the source
+    ``by`` is one of :data:`RACE_CRITERIA` (``MatchSettings.align_race_by`` holds the default).
+    ``by="coverage"`` keeps the map that reaches the most of the source
     (:func:`map_coverage`): a run from a wrong rigid orientation folds parts of the surface
     over one another, so it leaves more of the source unreached (FAUST_r 080 -> 097, a
     person's front/back swap: 0.7609 swapped against 0.7785 right). ``by="orientation"``

@@ -311,7 +311,7 @@ def match(source: PreparedShape, target: PreparedShape, method: str = "ini-zoomo
                 winner, race = race_runners_up(
                     out, alignment,
                     lambda k, R: zero_shot(source, target, settings, prior, run_progress(k), should_cancel, R),
-                    source, target, settings.align_race_by)
+                    source, target, by=settings.align_race_by)
                 out, rotation = race[winner]["result"], race[winner]["rotation"]
                 out.timings = {**first_timings, "align_race": time.perf_counter() - t1}
                 out.align_race = [{"distortion": r["distortion"], "orientation": r["orientation"],
