@@ -131,6 +131,32 @@ def test_full_mode_match_races_the_runner_up(small_creature):
     assert off.align_race == []
 
 
+def test_fast_mode_races_distinct_candidates_and_keeps_the_winners_rotation(small_creature):
+    from diffumatch.pipeline import MatchSettings, match
+
+    v, f = _elongated(small_creature)
+    R = Rotation.from_euler("xyz", [50, -120, 25], degrees=True).as_matrix()
+    src, tgt = prepare_shape(v, f, k=60), prepare_shape(v @ R.T, f, k=60)
+    al = estimate_rotation(src, tgt, n_race=3)
+    assert 1 <= len(al.runners_up) <= 2 and al.distortion is not None
+    kept = [al.rotation] + al.runners_up
+    assert all(_angle_deg(A, B) > 30.0 for i, A in enumerate(kept) for B in kept[i + 1:])  # no orientation twice
+    assert estimate_rotation(src, tgt).runners_up == []  # n_race = 1: no race
+    settings = MatchSettings(align="auto", k_final=50, align_race_k=40)
+    stages = []
+    out = match(src, tgt, "ini-zoomout-resolvent", settings, progress=lambda s, fr: stages.append((s, fr)))
+    assert len(out.align_race) == 1 + len(al.runners_up)
+    assert _angle_deg(out.rotation, R) < 3.0
+    # the race compares maps at align_race_k; the winner's ZoomOut then goes on to k_final
+    assert out.fmap.shape == (50, 50) and out.p2p.shape == (tgt.n_verts,)
+    fractions = [fr for _, fr in stages]
+    assert fractions == sorted(fractions) and any(s.startswith("runner-up orientation") for s, _ in stages)
+    # without the race the same rotation and map come out
+    solo = match(src, tgt, "ini-zoomout-resolvent", MatchSettings(align="auto", k_final=50, align_fast_race=1))
+    assert solo.align_race == [] and np.allclose(solo.rotation, out.rotation)
+    assert np.mean(solo.p2p == out.p2p) > 0.99
+
+
 def test_the_race_judges_the_final_maps(small_creature):
     from types import SimpleNamespace
 
@@ -194,7 +220,7 @@ def test_other_candidates_are_scored_when_no_plausible_map_is_good(small_creatur
     assert _angle_deg(al.rotation, R) < 3.0
 
 
-def test_alignment_ranks_with_the_methods_own_mask(small_creature):
+def test_alignment_ranks_with_any_mask(small_creature):
     from diffumatch.pipeline import MatchSettings
     from diffumatch.prior.weights import load_prior
 

@@ -328,32 +328,44 @@ class _CheapScorer:
 
 def estimate_rotation(source: PreparedShape, target: PreparedShape, *, settings=None, prior=None,
                       mask_kind: str = "resolvent", n_refine: int = 2, refine_rounds: int = 1,
-                      expand_above: float = 0.25, should_cancel=None) -> Alignment:
+                      expand_above: float = 0.25, should_cancel=None, n_race: int = 1) -> Alignment:
     """Choose the source rotation whose cheap map is closest to an isometry (see module doc).
 
     Args:
         settings: the pipeline's :class:`~diffumatch.pipeline.MatchSettings` (seed, k_init,
             masks, device; default settings if None).
-        mask_kind: the method's mask ('resolvent', 'laplacian', or 'diffmask' with ``prior``).
+        mask_kind: the mask of the cheap maps ('resolvent', 'laplacian', or 'diffmask' with
+            ``prior``).
         expand_above: if no plausible candidate's map has a distortion below this, the
             other principal-axis candidates are scored too (a pose can reorder a figure's two
             short axes: arms held forward make a body deeper than it is wide).
         should_cancel: polled before each cheap map (raises ``Cancelled``).
+        n_race: how many of the best candidates (after their refinement) come back, the
+            least distorted as ``rotation`` and the others as ``runners_up``, for the caller
+            to race by their real maps (:func:`race_runners_up`). The cheap maps rank a
+            person's front/back swap first on 3 of the first 15 rotated SCAPE_a pairs
+            (docs/BENCHMARKS.md, "The race in the fast mode").
     """
     score = _CheapScorer(source, target, settings or MatchSettings(), mask_kind, prior,
                          MapDistortion(source, target), should_cancel)
     scored = score.score_candidates(plausible_rotations(source, target), expand_above)
-    best_score, best_R = np.inf, np.eye(3)
-    for value, p2p, R in sorted(scored, key=lambda c: c[0])[:n_refine]:
+    refined = []
+    for value, p2p, R in sorted(scored, key=lambda c: c[0])[:max(n_refine, n_race)]:
         for _ in range(refine_rounds):  # ICP-like: rigid fit through the candidate's own map
             R_new = procrustes_rotation(source.verts[p2p], target.verts, target.mass)
             value_new, p2p_new = score(R_new)
             if value_new >= value:
                 break
             value, p2p, R = value_new, p2p_new, R_new
-        if value < best_score:
-            best_score, best_R = value, R
-    return Alignment(best_R, best_score, [v for v, _, _ in scored], len(scored))
+        refined.append((value, R))
+    refined.sort(key=lambda c: c[0])
+    distinct = []  # two candidates whose refits meet would race the same orientation twice
+    for value, R in refined:
+        if all(rotation_angle_deg(R, Q) > 30.0 for _, Q in distinct):
+            distinct.append((value, R))
+    refined = distinct
+    return Alignment(refined[0][1], refined[0][0], [v for v, _, _ in scored], len(scored),
+                     [R for _, R in refined[1:max(n_race, 1)]], score.distortion)
 
 
 def orientation_score(source: PreparedShape, target: PreparedShape, p2p: np.ndarray) -> float:

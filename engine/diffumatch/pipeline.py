@@ -58,6 +58,8 @@ class MatchSettings:
     align_probe_steps: int = 10    # full mode: choose the rotation by short runs of this many steps (0: cheap score)
     align_race_ratio: float = 1.5  # full mode: also run to the end the candidate whose probe came this close (0: off)
     align_race_by: str = "coverage"  # how the race judges the final maps (align.race_runners_up)
+    align_fast_race: int = 3       # fast modes: the best this many refined candidates race (1: off)
+    align_race_k: int = 60         # fast modes: the race compares maps refined to this size
     mirror_check: bool = True      # replace a clearly mirrored map by its composition with the source's symmetry
     net: FeatureNetSettings = field(default_factory=FeatureNetSettings)
     seed: int = 0
@@ -80,9 +82,10 @@ class Correspondence:
             the source's symmetry (``MatchSettings.mirror_check``, align.unmirror).
         snapshots: full mode only, for analysis: step -> {"raw", "masked"} (k, k) maps of the
             descriptors after that many optimisation steps (ZeroShotSettings.snapshots + last).
-        align_race: full mode with alignment only, if a close runner-up orientation was run to
-            the end (align.race_runners_up): per run, the first's first, a dict with its final
-            map ``p2p`` (n_T,), its ``distortion``, ``orientation`` and ``coverage``;
+        align_race: with alignment only, if runner-up orientations were raced
+            (align.race_runners_up; full mode: whole runs, fast modes: maps refined to
+            ``MatchSettings.align_race_k``): per run, the first's first, a dict with its map
+            ``p2p`` (n_T,), its ``distortion``, ``orientation`` and ``coverage``;
             align_race_winner: the index of the run kept.
     """
 
@@ -240,6 +243,71 @@ MODE_ALIASES = {"laplacian": "ini-zoomout-laplacian", "resolvent": "ini-zoomout-
 NEEDS_PRIOR = ("ini-zoomout-diffmask", "diffumatch")
 
 
+def _run_and_race(source, target, method, settings: MatchSettings, prior, rotation, alignment, progress,
+                  should_cancel) -> Correspondence:
+    """The method from ``rotation`` (None: as given); with ``alignment.runners_up`` also from
+    each of those, the maps judged by ``settings.align_race_by``
+    (:func:`~diffumatch.align.race_runners_up`). The result's ``rotation`` is the kept run's.
+
+    Full mode races whole runs. The fast modes race maps refined only to
+    ``settings.align_race_k`` and continue the winner's ZoomOut to ``k_final``, so a race of
+    n candidates costs n small ZoomOuts and one full one.
+    """
+    runners_up = alignment.runners_up if alignment is not None else []
+    fast = method != "diffumatch"
+    n_slots = 1 + len(runners_up) + (1 if fast and runners_up else 0)
+
+    base = 0.1 if alignment is not None else 0.0  # the alignment had the bar up to 0.1
+
+    def bar(slot_fraction):
+        return base + (1.0 - base) * slot_fraction / n_slots
+
+    def run_progress(k):  # the runs share the rest of the bar: run k of n_slots
+        def report(stage, frac):
+            if progress:
+                progress(stage if k == 0 else f"runner-up orientation: {stage}", bar(k + frac))
+        return report
+
+    if fast:
+        kind = method[len("ini-zoomout-"):]
+        race_settings = replace(settings, k_final=min(settings.k_final, settings.align_race_k)) if runners_up \
+            else settings
+
+        def run(k, R):
+            return ini_zoomout(source, target, kind, race_settings, run_progress(k), should_cancel, prior, R)
+    else:
+        def run(k, R):
+            return zero_shot(source, target, settings, prior, run_progress(k), should_cancel, R)
+
+    out = run(0, rotation)
+    if rotation is not None:
+        out.rotation = rotation
+    if not runners_up:
+        return out
+    from .align import race_runners_up
+
+    t1, first_timings = time.perf_counter(), out.timings
+    winner, race = race_runners_up(out, alignment, run, source, target, by=settings.align_race_by)
+    out, out.rotation = race[winner]["result"], race[winner]["rotation"]
+    out.timings = {**first_timings, "align_race": time.perf_counter() - t1}
+    out.align_race = [{"distortion": r["distortion"], "orientation": r["orientation"],
+                       "coverage": r["coverage"], "p2p": r["result"].p2p} for r in race]
+    out.align_race_winner = winner
+    if fast and race_settings.k_final < settings.k_final:  # the winner's ZoomOut goes on to k_final
+        t1 = time.perf_counter()
+
+        def zo_progress(i, n):
+            check_cancel(should_cancel)
+            if progress:
+                progress("zoomout", bar(n_slots - 1 + i / n))
+
+        C, p2p = refine_map(torch.as_tensor(out.fmap, device=settings.device), source, target, settings,
+                            zo_progress)
+        out.fmap, out.p2p = C.cpu().numpy(), p2p.cpu().numpy().astype(np.int64)
+        out.timings["zoomout"] += time.perf_counter() - t1
+    return out
+
+
 def match(source: PreparedShape, target: PreparedShape, method: str = "ini-zoomout-resolvent",
           settings: MatchSettings | None = None, progress: ProgressFn | None = None,
           should_cancel: Callable[[], bool] | None = None, prior=None,
@@ -287,41 +355,19 @@ def match(source: PreparedShape, target: PreparedShape, method: str = "ini-zoomo
                                            probe_progress, should_cancel, race_ratio=settings.align_race_ratio)
                 rotation = alignment.rotation
             else:
-                kind = "diffmask" if method == "diffumatch" else method[len("ini-zoomout-"):]
-                rotation = estimate_rotation(source, target, settings=settings, prior=prior, mask_kind=kind,
-                                             should_cancel=should_cancel).rotation
+                # the cheap maps that rank the candidates use the resolvent mask whatever the method's:
+                # on the first 18 rotated FAUST_r pairs the distilled mask's put a wrong rotation
+                # first on 4, the resolvent's on 2 (docs/BENCHMARKS.md, "The race in the fast mode")
+                alignment = estimate_rotation(source, target, settings=settings, mask_kind="resolvent",
+                                              should_cancel=should_cancel,
+                                              n_race=1 if method == "diffumatch" else settings.align_fast_race)
+                rotation = alignment.rotation
             t_align = time.perf_counter() - t1
             if progress:
                 progress("align", 0.1)
-        if method == "diffumatch":
-            runners_up = alignment.runners_up if alignment is not None else []
-
-            def run_progress(k):  # the runs share the bar: run k of 1 + len(runners_up)
-                def report(stage, frac):
-                    if progress:
-                        progress(stage if k == 0 else f"runner-up orientation: {stage}",
-                                 (k + frac) / (1 + len(runners_up)))
-                return report
-
-            out = zero_shot(source, target, settings, prior, run_progress(0), should_cancel, rotation)
-            if runners_up:
-                from .align import race_runners_up
-
-                t1, first_timings = time.perf_counter(), out.timings
-                winner, race = race_runners_up(
-                    out, alignment,
-                    lambda k, R: zero_shot(source, target, settings, prior, run_progress(k), should_cancel, R),
-                    source, target, by=settings.align_race_by)
-                out, rotation = race[winner]["result"], race[winner]["rotation"]
-                out.timings = {**first_timings, "align_race": time.perf_counter() - t1}
-                out.align_race = [{"distortion": r["distortion"], "orientation": r["orientation"],
-                                   "coverage": r["coverage"], "p2p": r["result"].p2p} for r in race]
-                out.align_race_winner = winner
-        else:
-            out = ini_zoomout(source, target, method[len("ini-zoomout-"):], settings, progress, should_cancel,
-                              prior, rotation)
+        out = _run_and_race(source, target, method, settings, prior, rotation, alignment, progress, should_cancel)
         if rotation is not None:
-            out.rotation, out.timings["align"] = rotation, t_align
+            out.timings["align"] = t_align
         from .align import MIRROR_THRESHOLD, orientation_score, unmirror
 
         out.orientation = orientation_score(source, target, out.p2p)
