@@ -16,9 +16,12 @@ the source such that ``R @ x_source`` is expressed in the target's frame:
    front/back swap gives a map that stays proper (it is consistent with *a* point
    map) but crosses the body. If no plausible candidate scores well, the other
    principal-axis candidates are scored too;
-3. the best two candidates are refined by a rigid Procrustes fit through their map
-   (ICP-like; ``refine_rounds`` fits, kept while the distortion drops) and the least
-   distorted wins.
+3. the best candidates are refined by a rigid Procrustes fit through their map
+   (ICP-like; ``refine_rounds`` fits, kept while the distortion drops). The least distorted
+   wins; with ``n_race`` > 1 the next distinct ones come back as runners-up, which the
+   fast modes race by the coverage of their real maps (:func:`race_runners_up`,
+   ``MatchSettings.align_fast_race``): the cheap maps of a person's front/back swap can be
+   less distorted than the right candidate's.
 
 The properness residual ``||C_raw - C_proper||^2 / ||C_raw||^2`` scored the candidates
 before; on articulated pairs it stays near 1 for every candidate and picked a wrong one

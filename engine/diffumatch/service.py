@@ -292,7 +292,7 @@ def run_job(job: dict, progress: Progress) -> dict:
             "rotation_deg": round(rotation_angle_deg(corr.rotation, np.eye(3)), 1),
             "orientation": round(float(corr.orientation), 3) if np.isfinite(corr.orientation) else None,
             "mirror_fixed": bool(corr.mirror_fixed),
-            # full mode: a close runner-up orientation was run to the end and won (align.race_runners_up)
+            # a runner-up orientation raced the first and won (align.race_runners_up; full and fast modes)
             "align_race_changed": corr.align_race_winner != 0,
             "mirrored": bool(np.isfinite(corr.orientation) and corr.orientation < MIRROR_THRESHOLD),
             "timings": {k: round(float(v), 3) for k, v in lm.timings.items()},
