@@ -62,9 +62,10 @@ class Alignment:
     """rotation (3, 3): apply to source coordinates; score: the map distortion of the chosen
     candidate (before the probe's final rigid refit); scores: the distortion of every candidate
     scored (plausible ones, plus the others when they were scored or probed too);
-    n_candidates: how many that was; runners_up: full mode only, rotations (3, 3) of the probed
-    candidates whose probe maps came close to the winner's (:func:`probe_rotation`), best first,
-    each refined like the winner; distortion: the :class:`MapDistortion` that scored them, to
+    n_candidates: how many that was; runners_up: rotations (3, 3) to race against the winner,
+    best first, each refined like the winner: the probed candidates whose probe maps came close
+    (full mode, :func:`probe_rotation`) or the next best refined candidates
+    (:func:`estimate_rotation` with ``n_race`` > 1); distortion: the :class:`MapDistortion` that scored them, to
     score the runs' final maps with (:func:`race_runners_up`)."""
 
     rotation: np.ndarray
@@ -345,8 +346,9 @@ def estimate_rotation(source: PreparedShape, target: PreparedShape, *, settings=
         should_cancel: polled before each cheap map (raises ``Cancelled``).
         n_race: how many of the best candidates (after their refinement) come back, the
             least distorted as ``rotation`` and the others as ``runners_up``, for the caller
-            to race by their real maps (:func:`race_runners_up`). The cheap maps rank a
-            person's front/back swap first on 3 of the first 15 rotated SCAPE_a pairs
+            to race by their real maps (:func:`race_runners_up`): the cheap maps of a
+            person's front/back swap can be the least distorted. On the first 40 rotated
+            SCAPE_a pairs a race of 3 gives 14.23 against 17.35 without
             (docs/BENCHMARKS.md, "The race in the fast mode").
     """
     score = _CheapScorer(source, target, settings or MatchSettings(), mask_kind, prior,
