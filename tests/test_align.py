@@ -151,10 +151,34 @@ def test_fast_mode_races_distinct_candidates_and_keeps_the_winners_rotation(smal
     assert out.fmap.shape == (50, 50) and out.p2p.shape == (tgt.n_verts,)
     fractions = [fr for _, fr in stages]
     assert fractions == sorted(fractions) and any(s.startswith("runner-up orientation") for s, _ in stages)
+    # the kept map is the method's own map from the winning rotation, refined by the settings' ZoomOut
+    again = match(src, tgt, "ini-zoomout-resolvent", settings, source_rotation=out.rotation)
+    assert np.array_equal(again.p2p, out.p2p) and np.allclose(again.fmap, out.fmap)
     # without the race the same rotation and map come out
     solo = match(src, tgt, "ini-zoomout-resolvent", MatchSettings(align="auto", k_final=50, align_fast_race=1))
     assert solo.align_race == [] and np.allclose(solo.rotation, out.rotation)
-    assert np.mean(solo.p2p == out.p2p) > 0.99
+    assert np.array_equal(solo.p2p, out.p2p)
+
+
+def test_sampled_cheap_maps_score_the_distortion_samples_and_find_the_rotation(small_creature):
+    from diffumatch.align import MapDistortion, _CheapScorer
+    from diffumatch.pipeline import MatchSettings
+
+    v, f = _elongated(small_creature)
+    R = Rotation.from_euler("xyz", [50, -120, 25], degrees=True).as_matrix()
+    src, tgt = prepare_shape(v, f, k=60), prepare_shape(v @ R.T, f, k=60)
+    distortion = MapDistortion(src, tgt, n_samples=50)
+    m = tgt.n_verts // 2
+    scorer = _CheapScorer(src, tgt, MatchSettings(), "resolvent", None, distortion, n_samples=m)
+    value, p2p = scorer(R)
+    idx, _ = tgt.quadrature_samples(m)
+    points, weights = scorer.fit_points()
+    assert p2p.shape == (m,) and points.shape == (m, 3) and np.isclose(weights.sum(), tgt.mass.sum())
+    full = np.zeros(tgt.n_verts, dtype=np.int64)
+    full[idx] = p2p  # the sampled images placed back: the distortion samples are among them
+    assert np.isclose(distortion(full), value)
+    al = estimate_rotation(src, tgt, cheap_samples=m)
+    assert _angle_deg(al.rotation, R) < 3.0
 
 
 def test_the_race_judges_the_final_maps(small_creature):

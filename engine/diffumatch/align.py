@@ -10,7 +10,8 @@ the source such that ``R @ x_source`` is expressed in the target's frame:
    extent stay in order, so a standing figure's height axis maps to the target's;
    4 or 8 of the 24 for figures and animals, all 24 for a near-isotropic blob);
 2. each candidate gets a cheap map (small random DiffusionNet fed the rotated XYZ, the
-   method's own masked 30x30 solve, ZoomOut 30->40) and is scored by that map's metric
+   resolvent-masked 30x30 solve, ZoomOut 30->40, in :func:`estimate_rotation` on 1000
+   farthest-point target samples only) and is scored by that map's metric
    distortion (:class:`MapDistortion`, biharmonic distances). Only the right
    orientation lets the XYZ features produce a near-isometric map; a 180-degree
    front/back swap gives a map that stays proper (it is consistent with *a* point
@@ -249,15 +250,6 @@ def rotation_angle_deg(A: np.ndarray, B: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(A.T @ B) - 1.0) / 2.0, -1.0, 1.0))))
 
 
-def _cheap_map(A_s, A_t, source, target, settings, mask_kind: str, prior, k_end: int) -> np.ndarray:
-    """(n_T,) target -> source point map of one candidate's descriptor coefficients: the
-    method's own masked solve (:func:`~diffumatch.pipeline.initial_map`) refined by ZoomOut
-    k_init -> k_end, i.e. the fast mode in miniature."""
-    C = initial_map(mask_kind, A_s, A_t, source, target, settings, prior)
-    _, p2p = refine_map(C, source, target, settings, k_end=k_end)
-    return p2p.cpu().numpy()
-
-
 class MapDistortion:
     """Metric distortion of target -> source point maps: how far a map is from an isometry.
 
@@ -277,7 +269,11 @@ class MapDistortion:
 
     def __call__(self, p2p: np.ndarray) -> float:
         """p2p (n_T,) target -> source. Returns the relative distortion (0 for an isometry)."""
-        d_source = _pairwise(self.emb_source[p2p[self.samples]])
+        return self.of_images(p2p[self.samples])
+
+    def of_images(self, images: np.ndarray) -> float:
+        """The distortion from the images (n_samples,) of ``self.samples`` alone (source vertices)."""
+        d_source = _pairwise(self.emb_source[images])
         return float(np.abs(d_source - self.d_target).mean() / self._scale)
 
 
@@ -298,10 +294,19 @@ def procrustes_rotation(src_pts: np.ndarray, tgt_pts: np.ndarray, weights: np.nd
 
 
 class _CheapScorer:
-    """``scorer(R) -> (distortion, p2p (n_T,))`` of the cheap map for source rotation R."""
+    """``scorer(R) -> (distortion, p2p)`` of the cheap map for source rotation R.
+
+    With ``n_samples`` = 0, p2p is the whole (n_T,) target -> source map. With ``n_samples``
+    > 0 the cheap map's ZoomOut runs on that many farthest-point target samples
+    (:meth:`~diffumatch.spectral.PreparedShape.quadrature_samples`) and p2p (n_samples,) holds
+    their images only: the distortion needs the images of its own 200 farthest-point samples,
+    which are the first 200 of these (same greedy order from vertex 0), and the rigid refit
+    weights the samples by the area they stand for. ``fit_points()`` gives the target points
+    and weights that p2p is indexed by.
+    """
 
     def __init__(self, source, target, settings, mask_kind: str, prior, distortion: MapDistortion,
-                 should_cancel=None, k_end: int = 40):
+                 should_cancel=None, k_end: int = 40, n_samples: int = 0):
         self.source, self.target, self.prior, self.distortion = source, target, prior, distortion
         self.mask_kind, self.should_cancel = mask_kind, should_cancel
         self.k_end = min(k_end, source.evecs.shape[1], target.evecs.shape[1])
@@ -311,13 +316,36 @@ class _CheapScorer:
         self.net = FeatureNetSettings(width=32, blocks=2, out=64, k_eig=64).build(settings.seed)
         self.net = self.net.to(settings.device).eval()
         self.A_t = shape_coefficients(self.net, target, settings.k_init, settings.device)
+        self.samples = None
+        if 0 < n_samples < target.n_verts:
+            idx, w = target.quadrature_samples(max(n_samples, len(distortion.samples), self.k_end + 1))
+            position = {int(v): i for i, v in enumerate(idx)}
+            if not all(int(v) in position for v in distortion.samples):
+                raise ValueError("the distortion's samples must be among the cheap maps' samples")
+            self.samples = (idx, w, np.array([position[int(v)] for v in distortion.samples]))
+
+    def fit_points(self) -> tuple[np.ndarray, np.ndarray]:
+        """(target points (n, 3), weights (n,)) that this scorer's p2p maps, for the rigid refit."""
+        if self.samples is None:
+            return self.target.verts, self.target.mass
+        return self.target.verts[self.samples[0]], self.samples[1]
 
     def __call__(self, R: np.ndarray):
         check_cancel(self.should_cancel)
         s = self.settings
         A_s = shape_coefficients(self.net, self.source, s.k_init, s.device, R)
-        p2p = _cheap_map(A_s, self.A_t, self.source, self.target, s, self.mask_kind, self.prior, self.k_end)
-        return self.distortion(p2p), p2p
+        C = initial_map(self.mask_kind, A_s, self.A_t, self.source, self.target, s, self.prior)
+        if self.samples is None:
+            p2p = refine_map(C, self.source, self.target, s, k_end=self.k_end)[1].cpu().numpy()
+            return self.distortion(p2p), p2p
+        idx, w, at_distortion_samples = self.samples
+        ops_s, ops_t = self.source.torch_ops(s.device), self.target.torch_ops(s.device)
+        phi_t = ops_t["evecs"][torch.as_tensor(idx, device=s.device)]
+        C, _ = fmaps.zoomout(C, ops_s["evecs"], phi_t, None, self.k_end, s.zoomout_step, final_p2p=False,
+                             samples=(torch.arange(len(idx), device=s.device),
+                                      torch.as_tensor(w, dtype=phi_t.dtype, device=s.device)))
+        p2p = fmaps.fmap_to_p2p(C, ops_s["evecs"], phi_t).cpu().numpy()
+        return self.distortion.of_images(p2p[at_distortion_samples]), p2p
 
     def score_candidates(self, plausible: list, expand_above: float) -> list:
         """[(distortion, p2p, R)] for the plausible candidates, followed by all the other
@@ -332,7 +360,8 @@ class _CheapScorer:
 
 def estimate_rotation(source: PreparedShape, target: PreparedShape, *, settings=None, prior=None,
                       mask_kind: str = "resolvent", n_refine: int = 2, refine_rounds: int = 1,
-                      expand_above: float = 0.25, should_cancel=None, n_race: int = 1) -> Alignment:
+                      expand_above: float = 0.25, should_cancel=None, n_race: int = 1,
+                      cheap_samples: int = 1000) -> Alignment:
     """Choose the source rotation whose cheap map is closest to an isometry (see module doc).
 
     Args:
@@ -350,14 +379,18 @@ def estimate_rotation(source: PreparedShape, target: PreparedShape, *, settings=
             person's front/back swap can be the least distorted. On the first 40 rotated
             SCAPE_a pairs a race of 3 gives 14.23 against 17.35 without
             (docs/BENCHMARKS.md, "The race in the fast mode").
+        cheap_samples: the cheap maps' ZoomOut and point maps run on this many target samples
+            (0: on every vertex); ranking and refitting need no more, and the nearest-neighbour
+            searches are most of the alignment's cost.
     """
     score = _CheapScorer(source, target, settings or MatchSettings(), mask_kind, prior,
-                         MapDistortion(source, target), should_cancel)
+                         MapDistortion(source, target), should_cancel, n_samples=cheap_samples)
+    fit_points, fit_weights = score.fit_points()
     scored = score.score_candidates(plausible_rotations(source, target), expand_above)
     refined = []
     for value, p2p, R in sorted(scored, key=lambda c: c[0])[:max(n_refine, n_race)]:
         for _ in range(refine_rounds):  # ICP-like: rigid fit through the candidate's own map
-            R_new = procrustes_rotation(source.verts[p2p], target.verts, target.mass)
+            R_new = procrustes_rotation(source.verts[p2p], fit_points, fit_weights)
             value_new, p2p_new = score(R_new)
             if value_new >= value:
                 break

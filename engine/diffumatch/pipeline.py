@@ -60,6 +60,7 @@ class MatchSettings:
     align_race_by: str = "coverage"  # how the race judges the final maps (align.race_runners_up)
     align_fast_race: int = 3       # fast modes: the best this many refined candidates race (1: off)
     align_race_k: int = 60         # fast modes: the race compares maps refined to this size
+    align_race_samples: int = 1500  # fast modes: ... by a ZoomOut on this many target samples (0: exact)
     mirror_check: bool = True      # replace a clearly mirrored map by its composition with the source's symmetry
     net: FeatureNetSettings = field(default_factory=FeatureNetSettings)
     seed: int = 0
@@ -249,35 +250,28 @@ def _run_and_race(source, target, method, settings: MatchSettings, prior, rotati
     each of those, the maps judged by ``settings.align_race_by``
     (:func:`~diffumatch.align.race_runners_up`). The result's ``rotation`` is the kept run's.
 
-    Full mode races whole runs. The fast modes race maps refined only to
-    ``settings.align_race_k`` and continue the winner's ZoomOut to ``k_final``, so a race of
-    n candidates costs n small ZoomOuts and one full one.
+    Full mode races whole runs. The fast modes race cheaper maps (:func:`_race_fast`).
     """
     runners_up = alignment.runners_up if alignment is not None else []
-    fast = method != "diffumatch"
-    n_slots = 1 + len(runners_up) + (1 if fast and runners_up else 0)
-
     base = 0.1 if alignment is not None else 0.0  # the alignment had the bar up to 0.1
 
-    def bar(slot_fraction):
-        return base + (1.0 - base) * slot_fraction / n_slots
-
-    def run_progress(k):  # the runs share the rest of the bar: run k of n_slots
+    def run_progress(k, n_slots, share=1.0):  # the runs share the rest of the bar: run k of n_slots
         def report(stage, frac):
             if progress:
-                progress(stage if k == 0 else f"runner-up orientation: {stage}", bar(k + frac))
+                fraction = base + (1.0 - base) * share * (k + frac) / n_slots
+                progress(stage if k == 0 else f"runner-up orientation: {stage}", fraction)
         return report
 
-    if fast:
-        kind = method[len("ini-zoomout-"):]
-        race_settings = replace(settings, k_final=min(settings.k_final, settings.align_race_k)) if runners_up \
-            else settings
-
+    if method == "diffumatch":
         def run(k, R):
-            return ini_zoomout(source, target, kind, race_settings, run_progress(k), should_cancel, prior, R)
+            return zero_shot(source, target, settings, prior, run_progress(k, 1 + len(runners_up)), should_cancel, R)
+    elif runners_up:
+        return _race_fast(source, target, method[len("ini-zoomout-"):], settings, prior, alignment,
+                          lambda k: run_progress(k, 1 + len(runners_up), share=0.3), progress, base, should_cancel)
     else:
         def run(k, R):
-            return zero_shot(source, target, settings, prior, run_progress(k), should_cancel, R)
+            return ini_zoomout(source, target, method[len("ini-zoomout-"):], settings, run_progress(k, 1),
+                               should_cancel, prior, R)
 
     out = run(0, rotation)
     if rotation is not None:
@@ -290,21 +284,84 @@ def _run_and_race(source, target, method, settings: MatchSettings, prior, rotati
     winner, race = race_runners_up(out, alignment, run, source, target, by=settings.align_race_by)
     out, out.rotation = race[winner]["result"], race[winner]["rotation"]
     out.timings = {**first_timings, "align_race": time.perf_counter() - t1}
+    _record_race(out, race, winner)
+    return out
+
+
+def _record_race(out: Correspondence, race: list, winner: int) -> None:
     out.align_race = [{"distortion": r["distortion"], "orientation": r["orientation"],
                        "coverage": r["coverage"], "p2p": r["result"].p2p} for r in race]
     out.align_race_winner = winner
-    if fast and race_settings.k_final < settings.k_final:  # the winner's ZoomOut goes on to k_final
+
+
+@dataclass
+class _RaceMap:
+    """A fast-mode race candidate: p2p (n_T,) its map refined to ``align_race_k`` (what is
+    judged) and C_init (k_init, k_init) the masked solve it came from."""
+
+    p2p: np.ndarray
+    C_init: torch.Tensor
+
+
+def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignment, race_progress, progress,
+               base: float, should_cancel) -> Correspondence:
+    """The fast mode from the best of ``alignment.rotation`` and its runners-up.
+
+    Each candidate's masked solve is refined only to ``settings.align_race_k``, by a ZoomOut
+    on ``settings.align_race_samples`` target samples (its final point map on every vertex),
+    and those maps race (:func:`~diffumatch.align.race_runners_up`). The target's
+    descriptors are computed once. Only the winner's solve is refined to ``k_final``, with the
+    settings' own ZoomOut, so the result is the method's map from the winning rotation, as
+    :func:`ini_zoomout` from that rotation would give it.
+    """
+    from .align import race_runners_up
+
+    s, dev = settings, settings.device
+    timings = {"descriptors": 0.0, "solve": 0.0}
+    t0 = time.perf_counter()
+    net = s.net.build(s.seed).to(dev).eval()
+    A_t = shape_coefficients(net, target, s.k_init, dev)
+    timings["descriptors"] += time.perf_counter() - t0
+    race_settings = replace(s, k_final=min(s.k_final, s.align_race_k),
+                            zoomout_samples=s.zoomout_samples or s.align_race_samples)
+
+    def run(k, R):
+        report = race_progress(k)
+        t0 = time.perf_counter()
+        A_s = shape_coefficients(net, source, s.k_init, dev, R)
         t1 = time.perf_counter()
+        C_init = initial_map(kind, A_s, A_t, source, target, s, prior)
+        t2 = time.perf_counter()
+        timings["descriptors"] += t1 - t0
+        timings["solve"] += t2 - t1
+        check_cancel(should_cancel)
 
         def zo_progress(i, n):
             check_cancel(should_cancel)
-            if progress:
-                progress("zoomout", bar(n_slots - 1 + i / n))
+            report("racing orientations", i / n)
 
-        C, p2p = refine_map(torch.as_tensor(out.fmap, device=settings.device), source, target, settings,
-                            zo_progress)
-        out.fmap, out.p2p = C.cpu().numpy(), p2p.cpu().numpy().astype(np.int64)
-        out.timings["zoomout"] += time.perf_counter() - t1
+        p2p = refine_map(C_init, source, target, race_settings, zo_progress)[1]
+        return _RaceMap(p2p.cpu().numpy().astype(np.int64), C_init)
+
+    t0, before = time.perf_counter(), timings["descriptors"] + timings["solve"]
+    first = run(0, alignment.rotation)
+    winner, race = race_runners_up(first, alignment, run, source, target, by=s.align_race_by)
+    # the race's own cost: its ZoomOuts and judging, not the descriptors and solves it needed
+    timings["align_race"] = time.perf_counter() - t0 - (timings["descriptors"] + timings["solve"] - before)
+
+    t0 = time.perf_counter()
+
+    def zo_progress(i, n):
+        check_cancel(should_cancel)
+        if progress:
+            progress("zoomout", base + (1.0 - base) * (0.3 + 0.7 * i / n))
+
+    C_init = race[winner]["result"].C_init
+    C, p2p = refine_map(C_init, source, target, s, zo_progress)
+    timings["zoomout"] = time.perf_counter() - t0
+    out = Correspondence(p2p.cpu().numpy().astype(np.int64), C.cpu().numpy(), C_init.cpu().numpy(),
+                         f"ini-zoomout-{kind}", timings, rotation=race[winner]["rotation"])
+    _record_race(out, race, winner)
     return out
 
 
