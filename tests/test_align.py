@@ -1,4 +1,5 @@
 import numpy as np
+import torch
 import pytest
 from scipy.spatial.transform import Rotation
 
@@ -177,8 +178,10 @@ def test_sampled_cheap_maps_score_the_distortion_samples_and_find_the_rotation(s
     full = np.zeros(tgt.n_verts, dtype=np.int64)
     full[idx] = p2p  # the sampled images placed back: the distortion samples are among them
     assert np.isclose(distortion(full), value)
+    threads = torch.get_num_threads()
     al = estimate_rotation(src, tgt, cheap_samples=m)
     assert _angle_deg(al.rotation, R) < 3.0
+    assert torch.get_num_threads() == threads  # the alignment's single-threaded block restores the count
 
 
 def test_the_race_judges_the_final_maps(small_creature):

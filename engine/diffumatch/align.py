@@ -45,6 +45,7 @@ the source's left/right symmetry; :func:`unmirror` composes it with that symmetr
 """
 from __future__ import annotations
 
+import contextlib
 import itertools
 from dataclasses import dataclass, field, replace
 
@@ -383,7 +384,35 @@ def estimate_rotation(source: PreparedShape, target: PreparedShape, *, settings=
             (0: on every vertex); ranking and refitting need no more, and the nearest-neighbour
             searches are most of the alignment's cost.
     """
-    score = _CheapScorer(source, target, settings or MatchSettings(), mask_kind, prior,
+    settings = settings or MatchSettings()
+    with _cpu_threads(1, settings.device):
+        return _estimate_rotation(source, target, settings, prior, mask_kind, n_refine, refine_rounds, expand_above,
+                                  should_cancel, n_race, cheap_samples)
+
+
+@contextlib.contextmanager
+def _cpu_threads(n: int, device):
+    """Run torch's CPU ops on at most ``n`` threads inside the block, then restore the count.
+
+    The cheap maps are many small operations (a 32-wide network, 1000-sample nearest
+    neighbours), which two threads do not speed up: on the 2-core benchmark machine
+    :func:`estimate_rotation` took 0.38 s per FAUST_r pair on one thread against 0.84-0.90 s
+    on two, whose runs stalled for about 0.1 s at random calls (docs/BENCHMARKS.md, alignment).
+    """
+    before = torch.get_num_threads()
+    if torch.device(device).type != "cpu" or before <= n:
+        yield
+        return
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def _estimate_rotation(source, target, settings, prior, mask_kind, n_refine, refine_rounds, expand_above,
+                       should_cancel, n_race, cheap_samples) -> Alignment:
+    score = _CheapScorer(source, target, settings, mask_kind, prior,
                          MapDistortion(source, target), should_cancel, n_samples=cheap_samples)
     fit_points, fit_weights = score.fit_points()
     scored = score.score_candidates(plausible_rotations(source, target), expand_above)

@@ -60,7 +60,6 @@ class MatchSettings:
     align_race_by: str = "coverage"  # how the race judges the final maps (align.race_runners_up)
     align_fast_race: int = 3       # fast modes: the best this many refined candidates race (1: off)
     align_race_k: int = 60         # fast modes: the race compares maps refined to this size
-    align_race_samples: int = 1500  # fast modes: ... by a ZoomOut on this many target samples (0: exact)
     mirror_check: bool = True      # replace a clearly mirrored map by its composition with the source's symmetry
     net: FeatureNetSettings = field(default_factory=FeatureNetSettings)
     seed: int = 0
@@ -297,33 +296,33 @@ def _record_race(out: Correspondence, race: list, winner: int) -> None:
 @dataclass
 class _RaceMap:
     """A fast-mode race candidate: p2p (n_T,) its map refined to ``align_race_k`` (what is
-    judged) and C_init (k_init, k_init) the masked solve it came from."""
+    judged), C_init (k_init, k_init) the masked solve it came from and C (k, k) the refined map."""
 
     p2p: np.ndarray
     C_init: torch.Tensor
+    C: torch.Tensor
 
 
 def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignment, race_progress, progress,
                base: float, should_cancel) -> Correspondence:
     """The fast mode from the best of ``alignment.rotation`` and its runners-up.
 
-    Each candidate's masked solve is refined only to ``settings.align_race_k``, by a ZoomOut
-    on ``settings.align_race_samples`` target samples (its final point map on every vertex),
-    and those maps race (:func:`~diffumatch.align.race_runners_up`). The target's
-    descriptors are computed once. Only the winner's solve is refined to ``k_final``, with the
-    settings' own ZoomOut, so the result is the method's map from the winning rotation, as
-    :func:`ini_zoomout` from that rotation would give it.
+    Each candidate's masked solve is refined by the settings' ZoomOut only to
+    ``settings.align_race_k``, and those maps race (:func:`~diffumatch.align.race_runners_up`);
+    the target's descriptors are computed once. The winner's ZoomOut then goes on to
+    ``k_final``. ZoomOut's schedule does not depend on where it ends, so the result is the
+    method's map from the winning rotation, as :func:`ini_zoomout` from that rotation gives it.
     """
     from .align import race_runners_up
 
     s, dev = settings, settings.device
-    timings = {"descriptors": 0.0, "solve": 0.0}
+    timings = {"descriptors": 0.0, "solve": 0.0, "zoomout": 0.0}
     t0 = time.perf_counter()
     net = s.net.build(s.seed).to(dev).eval()
     A_t = shape_coefficients(net, target, s.k_init, dev)
     timings["descriptors"] += time.perf_counter() - t0
-    race_settings = replace(s, k_final=min(s.k_final, s.align_race_k),
-                            zoomout_samples=s.zoomout_samples or s.align_race_samples)
+    race_settings = replace(s, k_final=min(s.k_final, s.align_race_k))
+    race_zoomout = []  # seconds per candidate
 
     def run(k, R):
         report = race_progress(k)
@@ -340,26 +339,31 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
             check_cancel(should_cancel)
             report("racing orientations", i / n)
 
-        p2p = refine_map(C_init, source, target, race_settings, zo_progress)[1]
-        return _RaceMap(p2p.cpu().numpy().astype(np.int64), C_init)
+        C, p2p = refine_map(C_init, source, target, race_settings, zo_progress)
+        race_zoomout.append(time.perf_counter() - t2)
+        return _RaceMap(p2p.cpu().numpy().astype(np.int64), C_init, C)
 
-    t0, before = time.perf_counter(), timings["descriptors"] + timings["solve"]
+    t0, target_descriptors = time.perf_counter(), timings["descriptors"]
     first = run(0, alignment.rotation)
     winner, race = race_runners_up(first, alignment, run, source, target, by=s.align_race_by)
-    # the race's own cost: its ZoomOuts and judging, not the descriptors and solves it needed
-    timings["align_race"] = time.perf_counter() - t0 - (timings["descriptors"] + timings["solve"] - before)
+    kept = race[winner]["result"]
+    # the race's own cost is the losers' ZoomOuts and the judging: the descriptors and solves are
+    # counted as such, and the winner's ZoomOut to align_race_k is the start of its map's
+    timings["align_race"] = (time.perf_counter() - t0 - (timings["descriptors"] - target_descriptors)
+                             - timings["solve"] - race_zoomout[winner])
+    timings["zoomout"] = race_zoomout[winner]
+    C, p2p = kept.C, torch.as_tensor(kept.p2p)
+    if race_settings.k_final < s.k_final:
+        t0 = time.perf_counter()
 
-    t0 = time.perf_counter()
+        def zo_progress(i, n):
+            check_cancel(should_cancel)
+            if progress:
+                progress("zoomout", base + (1.0 - base) * (0.3 + 0.7 * i / n))
 
-    def zo_progress(i, n):
-        check_cancel(should_cancel)
-        if progress:
-            progress("zoomout", base + (1.0 - base) * (0.3 + 0.7 * i / n))
-
-    C_init = race[winner]["result"].C_init
-    C, p2p = refine_map(C_init, source, target, s, zo_progress)
-    timings["zoomout"] = time.perf_counter() - t0
-    out = Correspondence(p2p.cpu().numpy().astype(np.int64), C.cpu().numpy(), C_init.cpu().numpy(),
+        C, p2p = refine_map(kept.C, source, target, s, zo_progress)
+        timings["zoomout"] += time.perf_counter() - t0
+    out = Correspondence(p2p.cpu().numpy().astype(np.int64), C.cpu().numpy(), kept.C_init.cpu().numpy(),
                          f"ini-zoomout-{kind}", timings, rotation=race[winner]["rotation"])
     _record_race(out, race, winner)
     return out
