@@ -79,30 +79,38 @@ def _full_mode_timings(names, shapes, settings, prior, n_pairs: int) -> dict:
 
 
 def _alignment_timings(names, meshes, shapes, settings) -> dict:
-    """The fast (resolvent) mode on a randomly rotated target, with and without ``--align auto``.
+    """The fast modes (resolvent and, with the prior's weights, the learned mask) on a randomly
+    rotated target, with and without ``--align auto``.
 
     The ratio of the two is the cost of alignment (issue 7 asks for at most 2x).
     """
     from dataclasses import replace
 
+    from ..prior.weights import load_prior
     from .run import random_rotation
 
+    try:
+        prior = load_prior(settings.prior_path)
+        methods = ("ini-zoomout-resolvent", "ini-zoomout-diffmask")
+    except FileNotFoundError:
+        prior, methods = None, ("ini-zoomout-resolvent",)
     plain_settings, aligned = replace(settings, align="none"), replace(settings, align="auto")
-    plain, auto, align_only = [], [], []
+    rows = {}
     for i, (a, b) in enumerate(zip(names[:-1], names[1:])):
         v, f = meshes[b]
         with tempfile.TemporaryDirectory() as cache:  # prepared before the clock starts
             T = prepare_shape(v @ random_rotation(0, i).T, f, cache_dir=cache)
-        t0 = time.perf_counter()
-        match(shapes[a], T, "ini-zoomout-resolvent", plain_settings)
-        plain.append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
-        corr = match(shapes[a], T, "ini-zoomout-resolvent", aligned)
-        auto.append(time.perf_counter() - t0)
-        align_only.append(corr.timings["align"])
-    return {"ini-zoomout-resolvent match, rotated target, --align none": plain,
-            "ini-zoomout-resolvent match, rotated target, --align auto": auto,
-            "alignment alone (estimate_rotation), rotated target": align_only}
+        for method in methods:
+            t0 = time.perf_counter()
+            match(shapes[a], T, method, plain_settings, prior=prior)
+            rows.setdefault(f"{method} match, rotated target, --align none", []).append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            corr = match(shapes[a], T, method, aligned, prior=prior)
+            rows.setdefault(f"{method} match, rotated target, --align auto", []).append(time.perf_counter() - t0)
+            if method == methods[0]:
+                rows.setdefault("alignment alone (estimate_rotation), rotated target", []).append(
+                    corr.timings["align"])
+    return rows
 
 
 def profile_timings(data_dir: str, n_shapes: int = 5, docs: str | None = "docs",
