@@ -341,7 +341,8 @@ class _CheapScorer:
             return self.distortion(p2p), p2p
         idx, w, at_distortion_samples = self.samples
         ops_s, ops_t = self.source.torch_ops(s.device), self.target.torch_ops(s.device)
-        phi_t = ops_t["evecs"][torch.as_tensor(idx, device=s.device)]
+        phi_t = ops_t["evecs"][torch.as_tensor(idx, device=s.device)]  # (m, k): the samples' rows only,
+        # so the sampled ZoomOut's sample indices are 0..m-1 and its final point map is of the samples too
         C, _ = fmaps.zoomout(C, ops_s["evecs"], phi_t, None, self.k_end, s.zoomout_step, final_p2p=False,
                              samples=(torch.arange(len(idx), device=s.device),
                                       torch.as_tensor(w, dtype=phi_t.dtype, device=s.device)))
