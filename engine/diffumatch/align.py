@@ -386,9 +386,28 @@ def estimate_rotation(source: PreparedShape, target: PreparedShape, *, settings=
             searches are most of the alignment's cost.
     """
     settings = settings or MatchSettings()
-    with _cpu_threads(1, settings.device):
-        return _estimate_rotation(source, target, settings, prior, mask_kind, n_refine, refine_rounds, expand_above,
-                                  should_cancel, n_race, cheap_samples)
+    with _cpu_threads(1, settings.device):  # many small operations: see _cpu_threads
+        score = _CheapScorer(source, target, settings, mask_kind, prior,
+                             MapDistortion(source, target), should_cancel, n_samples=cheap_samples)
+        fit_points, fit_weights = score.fit_points()
+        scored = score.score_candidates(plausible_rotations(source, target), expand_above)
+        refined = []
+        for value, p2p, R in sorted(scored, key=lambda c: c[0])[:max(n_refine, n_race)]:
+            for _ in range(refine_rounds):  # ICP-like: rigid fit through the candidate's own map
+                R_new = procrustes_rotation(source.verts[p2p], fit_points, fit_weights)
+                value_new, p2p_new = score(R_new)
+                if value_new >= value:
+                    break
+                value, p2p, R = value_new, p2p_new, R_new
+            refined.append((value, R))
+        refined.sort(key=lambda c: c[0])
+        distinct = []  # two candidates whose refits meet would race the same orientation twice
+        for value, R in refined:
+            if all(rotation_angle_deg(R, Q) > 30.0 for _, Q in distinct):
+                distinct.append((value, R))
+        refined = distinct
+        return Alignment(refined[0][1], refined[0][0], [v for v, _, _ in scored], len(scored),
+                         [R for _, R in refined[1:max(n_race, 1)]], score.distortion)
 
 
 @contextlib.contextmanager
@@ -409,31 +428,6 @@ def _cpu_threads(n: int, device):
         yield
     finally:
         torch.set_num_threads(before)
-
-
-def _estimate_rotation(source, target, settings, prior, mask_kind, n_refine, refine_rounds, expand_above,
-                       should_cancel, n_race, cheap_samples) -> Alignment:
-    score = _CheapScorer(source, target, settings, mask_kind, prior,
-                         MapDistortion(source, target), should_cancel, n_samples=cheap_samples)
-    fit_points, fit_weights = score.fit_points()
-    scored = score.score_candidates(plausible_rotations(source, target), expand_above)
-    refined = []
-    for value, p2p, R in sorted(scored, key=lambda c: c[0])[:max(n_refine, n_race)]:
-        for _ in range(refine_rounds):  # ICP-like: rigid fit through the candidate's own map
-            R_new = procrustes_rotation(source.verts[p2p], fit_points, fit_weights)
-            value_new, p2p_new = score(R_new)
-            if value_new >= value:
-                break
-            value, p2p, R = value_new, p2p_new, R_new
-        refined.append((value, R))
-    refined.sort(key=lambda c: c[0])
-    distinct = []  # two candidates whose refits meet would race the same orientation twice
-    for value, R in refined:
-        if all(rotation_angle_deg(R, Q) > 30.0 for _, Q in distinct):
-            distinct.append((value, R))
-    refined = distinct
-    return Alignment(refined[0][1], refined[0][0], [v for v, _, _ in scored], len(scored),
-                     [R for _, R in refined[1:max(n_race, 1)]], score.distortion)
 
 
 def orientation_score(source: PreparedShape, target: PreparedShape, p2p: np.ndarray) -> float:

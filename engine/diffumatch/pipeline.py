@@ -136,12 +136,17 @@ def _axiomatic_mask(kind: str, source: PreparedShape, target: PreparedShape, s: 
 
 
 def descriptor_coefficients(source: PreparedShape, target: PreparedShape, settings: MatchSettings,
-                            source_rotation: np.ndarray | None = None):
-    """Random-weight DiffusionNet on XYZ -> spectral coefficients (k_init, d) on both shapes."""
+                            source_rotation: np.ndarray | None = None,
+                            target_coefficients: torch.Tensor | None = None):
+    """Random-weight DiffusionNet on XYZ -> spectral coefficients (k_init, d) on both shapes.
+
+    ``target_coefficients``: the target's, if an earlier call with the same settings computed
+    them (they do not depend on the source's rotation)."""
     s, dev = settings, settings.device
     net = s.net.build(s.seed).to(dev).eval()
-    return [shape_coefficients(net, source, s.k_init, dev, source_rotation),
-            shape_coefficients(net, target, s.k_init, dev)]
+    if target_coefficients is None:
+        target_coefficients = shape_coefficients(net, target, s.k_init, dev)
+    return [shape_coefficients(net, source, s.k_init, dev, source_rotation), target_coefficients]
 
 
 def refine_map(C: torch.Tensor, source: PreparedShape, target: PreparedShape, settings: MatchSettings,
@@ -179,12 +184,15 @@ def initial_map(mask_kind: str, A_s: torch.Tensor, A_t: torch.Tensor, source: Pr
 
 def ini_zoomout(source: PreparedShape, target: PreparedShape, mask_kind: str, settings: MatchSettings,
                 progress: ProgressFn | None = None, should_cancel=None, prior=None,
-                source_rotation: np.ndarray | None = None) -> Correspondence:
-    """Random-weight DiffusionNet descriptors -> masked 30x30 solve -> ZoomOut -> point map."""
+                source_rotation: np.ndarray | None = None,
+                target_coefficients: torch.Tensor | None = None) -> Correspondence:
+    """Random-weight DiffusionNet descriptors -> masked 30x30 solve -> ZoomOut -> point map.
+
+    ``target_coefficients``: see :func:`descriptor_coefficients`."""
     s = settings
     timings = {}
     t0 = time.perf_counter()
-    A_s, A_t = descriptor_coefficients(source, target, s, source_rotation)
+    A_s, A_t = descriptor_coefficients(source, target, s, source_rotation, target_coefficients)
     timings["descriptors"] = time.perf_counter() - t0
     check_cancel(should_cancel)
     if progress:
@@ -293,21 +301,11 @@ def _record_race(out: Correspondence, race: list, winner: int) -> None:
     out.align_race_winner = winner
 
 
-@dataclass
-class _RaceMap:
-    """A fast-mode race candidate: p2p (n_T,) its map refined to ``align_race_k`` (what is
-    judged), C_init (k_init, k_init) the masked solve it came from and C (k, k) the refined map."""
-
-    p2p: np.ndarray
-    C_init: torch.Tensor
-    C: torch.Tensor
-
-
 def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignment, race_progress, progress,
                base: float, should_cancel) -> Correspondence:
     """The fast mode from the best of ``alignment.rotation`` and its runners-up.
 
-    Each candidate's masked solve is refined by the settings' ZoomOut only to
+    Each candidate's fast-mode map is refined by the settings' ZoomOut only to
     ``settings.align_race_k``, and those maps race (:func:`~diffumatch.align.race_runners_up`);
     the target's descriptors are computed once. The winner's ZoomOut then goes on to
     ``k_final``. ZoomOut's schedule does not depend on where it ends, so the result is the
@@ -315,44 +313,24 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
     """
     from .align import race_runners_up
 
-    s, dev = settings, settings.device
-    timings = {"descriptors": 0.0, "solve": 0.0, "zoomout": 0.0}
+    s = settings
     t0 = time.perf_counter()
-    net = s.net.build(s.seed).to(dev).eval()
-    A_t = shape_coefficients(net, target, s.k_init, dev)
-    timings["descriptors"] += time.perf_counter() - t0
+    A_t = descriptor_coefficients(source, target, s)[1]
+    t_target = time.perf_counter() - t0
     race_settings = replace(s, k_final=min(s.k_final, s.align_race_k))
-    race_zoomout = []  # seconds per candidate
 
     def run(k, R):
-        report = race_progress(k)
-        t0 = time.perf_counter()
-        A_s = shape_coefficients(net, source, s.k_init, dev, R)
-        t1 = time.perf_counter()
-        C_init = initial_map(kind, A_s, A_t, source, target, s, prior)
-        t2 = time.perf_counter()
-        timings["descriptors"] += t1 - t0
-        timings["solve"] += t2 - t1
-        check_cancel(should_cancel)
+        return ini_zoomout(source, target, kind, race_settings, race_progress(k), should_cancel, prior, R, A_t)
 
-        def zo_progress(i, n):
-            check_cancel(should_cancel)
-            report("racing orientations", i / n)
-
-        C, p2p = refine_map(C_init, source, target, race_settings, zo_progress)
-        race_zoomout.append(time.perf_counter() - t2)
-        return _RaceMap(p2p.cpu().numpy().astype(np.int64), C_init, C)
-
-    t0, target_descriptors = time.perf_counter(), timings["descriptors"]
-    first = run(0, alignment.rotation)
-    winner, race = race_runners_up(first, alignment, run, source, target, by=s.align_race_by)
-    kept = race[winner]["result"]
-    # the race's own cost is the losers' ZoomOuts and the judging: the descriptors and solves are
-    # counted as such, and the winner's ZoomOut to align_race_k is the start of its map's
-    timings["align_race"] = (time.perf_counter() - t0 - (timings["descriptors"] - target_descriptors)
-                             - timings["solve"] - race_zoomout[winner])
-    timings["zoomout"] = race_zoomout[winner]
-    C, p2p = kept.C, torch.as_tensor(kept.p2p)
+    t0 = time.perf_counter()
+    winner, race = race_runners_up(run(0, alignment.rotation), alignment, run, source, target,
+                                   by=s.align_race_by)
+    out = race[winner]["result"]
+    # the race's own cost is the losers' runs and the judging; the winner's run is the start of its map
+    out.timings = {**out.timings, "align_race": time.perf_counter() - t0 - sum(out.timings.values())}
+    out.timings["descriptors"] += t_target
+    out.rotation = race[winner]["rotation"]
+    _record_race(out, race, winner)
     if race_settings.k_final < s.k_final:
         t0 = time.perf_counter()
 
@@ -361,11 +339,9 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
             if progress:
                 progress("zoomout", base + (1.0 - base) * (0.3 + 0.7 * i / n))
 
-        C, p2p = refine_map(kept.C, source, target, s, zo_progress)
-        timings["zoomout"] += time.perf_counter() - t0
-    out = Correspondence(p2p.cpu().numpy().astype(np.int64), C.cpu().numpy(), kept.C_init.cpu().numpy(),
-                         f"ini-zoomout-{kind}", timings, rotation=race[winner]["rotation"])
-    _record_race(out, race, winner)
+        C, p2p = refine_map(torch.as_tensor(out.fmap, device=s.device), source, target, s, zo_progress)
+        out.fmap, out.p2p = C.cpu().numpy(), p2p.cpu().numpy().astype(np.int64)
+        out.timings["zoomout"] += time.perf_counter() - t0
     return out
 
 
