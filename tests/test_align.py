@@ -5,7 +5,7 @@ from scipy.spatial.transform import Rotation
 
 from diffumatch import prepare_shape
 from diffumatch.align import (candidate_rotations, estimate_rotation, orientation_score, plausible_rotations,
-                              probe_rotation, procrustes_rotation)
+                              probe_rotation, procrustes_rotation, robust_rotation)
 
 
 def _angle_deg(A, B):
@@ -32,6 +32,23 @@ def test_procrustes_is_exact_on_a_rigid_copy():
     pts = rng.standard_normal((50, 3))
     R = Rotation.random(random_state=1).as_matrix()
     assert np.allclose(procrustes_rotation(pts, pts @ R.T + 2.0, np.ones(50)), R, atol=1e-10)
+
+
+def test_robust_fit_ignores_pairs_that_moved():
+    # a rigid body whose last 30 % of points moved (a limb in another pose): the robust fit
+    # recovers the rotation of the rest, the least-squares fit does not
+    rng = np.random.default_rng(0)
+    pts = rng.standard_normal((400, 3))
+    R = Rotation.random(random_state=3).as_matrix()
+    tgt = pts @ R.T
+    moved = np.arange(280, 400)
+    limb = Rotation.from_euler("z", 60, degrees=True).as_matrix()
+    centre = tgt[moved].mean(0)
+    tgt[moved] = (tgt[moved] - centre) @ limb.T + centre + np.array([1.5, 0.0, 0.0])
+    w = np.ones(len(pts))
+    assert _angle_deg(procrustes_rotation(pts, tgt, w), R) > 10.0
+    assert _angle_deg(robust_rotation(pts, tgt, w), R) < 1.0
+    assert np.allclose(robust_rotation(pts, tgt, w, iterations=0), procrustes_rotation(pts, tgt, w))
 
 
 def test_mirrored_copy_is_detected_as_mirrored(small_creature):

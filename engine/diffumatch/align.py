@@ -17,8 +17,9 @@ the source such that ``R @ x_source`` is expressed in the target's frame:
    front/back swap gives a map that stays proper (it is consistent with *a* point
    map) but crosses the body. If no plausible candidate scores well, the other
    principal-axis candidates are scored too;
-3. the best candidates are refined by a rigid Procrustes fit through their map
-   (ICP-like; ``refine_rounds`` fits, kept while the distortion drops). The least distorted
+3. the best candidates are refined by a rigid fit through their map, robust to the pairs
+   that a pose change moves (:func:`robust_rotation`; ICP-like; ``refine_rounds`` fits,
+   kept while the distortion drops). The least distorted
    wins; with ``n_race`` > 1 the next distinct ones come back as runners-up, which the
    fast modes race by the coverage of their real maps (:func:`race_runners_up`,
    ``MatchSettings.align_fast_race``): the cheap maps of a person's front/back swap can be
@@ -294,6 +295,30 @@ def procrustes_rotation(src_pts: np.ndarray, tgt_pts: np.ndarray, weights: np.nd
     return U @ D @ Vt
 
 
+def robust_rotation(src_pts: np.ndarray, tgt_pts: np.ndarray, weights: np.ndarray,
+                    iterations: int = 5) -> np.ndarray:
+    """(3, 3) proper rotation fitted like :func:`procrustes_rotation`, robust to outliers.
+
+    Iteratively reweighted: after each fit, pair i's weight becomes
+    ``w_i / (1 + (r_i / c)^2)^2`` (Geman-McClure), r_i its residual distance after the fit
+    and c the median residual. A map between two poses of a figure is right on most of the
+    body, but where limbs moved their pairs pull a least-squares fit off: on rotated FAUST_r
+    080 -> 088 the plain fit through the cheap map ends 13.5 degrees from the ground-truth
+    rotation and this one 8.6 (docs/BENCHMARKS.md, alignment).
+    ``iterations`` = 0 is the plain fit.
+    """
+    R, w = procrustes_rotation(src_pts, tgt_pts, weights), weights
+    for _ in range(iterations):
+        wn = w / w.sum()
+        centred_s = src_pts - (wn[:, None] * src_pts).sum(0)
+        centred_t = tgt_pts - (wn[:, None] * tgt_pts).sum(0)
+        r = np.linalg.norm(centred_s @ R.T - centred_t, axis=1)
+        scale = max(float(np.median(r)), 1e-12)
+        w = weights / (1.0 + (r / scale) ** 2) ** 2
+        R = procrustes_rotation(src_pts, tgt_pts, w)
+    return R
+
+
 class _CheapScorer:
     """``scorer(R) -> (distortion, p2p)`` of the cheap map for source rotation R.
 
@@ -363,7 +388,7 @@ class _CheapScorer:
 def estimate_rotation(source: PreparedShape, target: PreparedShape, *, settings=None, prior=None,
                       mask_kind: str = "resolvent", n_refine: int = 2, refine_rounds: int = 1,
                       expand_above: float = 0.25, should_cancel=None, n_race: int = 1,
-                      cheap_samples: int = 1000) -> Alignment:
+                      cheap_samples: int = 1000, robust_iterations: int = 5) -> Alignment:
     """Choose the source rotation whose cheap map is closest to an isometry (see module doc).
 
     Args:
@@ -384,6 +409,8 @@ def estimate_rotation(source: PreparedShape, target: PreparedShape, *, settings=
         cheap_samples: the cheap maps' ZoomOut and point maps run on this many target samples
             (0: on every vertex); ranking and refitting need no more, and the nearest-neighbour
             searches are most of the alignment's cost.
+        robust_iterations: reweighting rounds of each candidate's rigid refit
+            (:func:`robust_rotation`; 0: plain least squares).
     """
     settings = settings or MatchSettings()
     with _cpu_threads(1, settings.device):  # many small operations: see _cpu_threads
@@ -394,7 +421,7 @@ def estimate_rotation(source: PreparedShape, target: PreparedShape, *, settings=
         refined = []
         for value, p2p, R in sorted(scored, key=lambda c: c[0])[:max(n_refine, n_race)]:
             for _ in range(refine_rounds):  # ICP-like: rigid fit through the candidate's own map
-                R_new = procrustes_rotation(source.verts[p2p], fit_points, fit_weights)
+                R_new = robust_rotation(source.verts[p2p], fit_points, fit_weights, robust_iterations)
                 value_new, p2p_new = score(R_new)
                 if value_new >= value:
                     break
