@@ -285,11 +285,15 @@ def _pairwise(x: np.ndarray) -> np.ndarray:
     return np.sqrt(np.maximum(sq[:, None] + sq[None, :] - 2.0 * x @ x.T, 0.0))
 
 
+def _centred(pts: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """pts (n, 3) minus their mean under weights w (n,) that sum to 1."""
+    return pts - (w[:, None] * pts).sum(0)
+
+
 def procrustes_rotation(src_pts: np.ndarray, tgt_pts: np.ndarray, weights: np.ndarray) -> np.ndarray:
     """(3, 3) proper rotation R minimising sum_i w_i |R s_i - t_i|^2 (centred, Kabsch)."""
     w = weights / weights.sum()
-    s = src_pts - (w[:, None] * src_pts).sum(0)
-    t = tgt_pts - (w[:, None] * tgt_pts).sum(0)
+    s, t = _centred(src_pts, w), _centred(tgt_pts, w)
     U, _, Vt = np.linalg.svd((w[:, None] * t).T @ s)
     D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
     return U @ D @ Vt
@@ -309,10 +313,8 @@ def robust_rotation(src_pts: np.ndarray, tgt_pts: np.ndarray, weights: np.ndarra
     """
     R, w = procrustes_rotation(src_pts, tgt_pts, weights), weights
     for _ in range(iterations):
-        wn = w / w.sum()
-        centred_s = src_pts - (wn[:, None] * src_pts).sum(0)
-        centred_t = tgt_pts - (wn[:, None] * tgt_pts).sum(0)
-        r = np.linalg.norm(centred_s @ R.T - centred_t, axis=1)
+        wn = w / w.sum()  # the centroids of the fit just made
+        r = np.linalg.norm(_centred(src_pts, wn) @ R.T - _centred(tgt_pts, wn), axis=1)
         scale = max(float(np.median(r)), 1e-12)
         w = weights / (1.0 + (r / scale) ** 2) ** 2
         R = procrustes_rotation(src_pts, tgt_pts, w)

@@ -135,15 +135,25 @@ def _axiomatic_mask(kind: str, source: PreparedShape, target: PreparedShape, s: 
     raise ValueError(kind)
 
 
+def _feature_net(settings: MatchSettings):
+    """The fast modes' random-weight DiffusionNet (its weights fixed by ``settings.seed``), frozen."""
+    return settings.net.build(settings.seed).to(settings.device).eval()
+
+
+def target_descriptor_coefficients(target: PreparedShape, settings: MatchSettings) -> torch.Tensor:
+    """The target's (k_init, d) half of :func:`descriptor_coefficients`, alone."""
+    return shape_coefficients(_feature_net(settings), target, settings.k_init, settings.device)
+
+
 def descriptor_coefficients(source: PreparedShape, target: PreparedShape, settings: MatchSettings,
                             source_rotation: np.ndarray | None = None,
                             target_coefficients: torch.Tensor | None = None):
     """Random-weight DiffusionNet on XYZ -> spectral coefficients (k_init, d) on both shapes.
 
     ``target_coefficients``: the target's, if an earlier call with the same settings computed
-    them (they do not depend on the source's rotation)."""
+    them (:func:`target_descriptor_coefficients`; they do not depend on the source's rotation)."""
     s, dev = settings, settings.device
-    net = s.net.build(s.seed).to(dev).eval()
+    net = _feature_net(s)
     if target_coefficients is None:
         target_coefficients = shape_coefficients(net, target, s.k_init, dev)
     return [shape_coefficients(net, source, s.k_init, dev, source_rotation), target_coefficients]
@@ -315,7 +325,7 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
 
     s = settings
     t0 = time.perf_counter()
-    A_t = descriptor_coefficients(source, target, s)[1]
+    A_t = target_descriptor_coefficients(target, s)
     t_target = time.perf_counter() - t0
     race_settings = replace(s, k_final=min(s.k_final, s.align_race_k))
 
