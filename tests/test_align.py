@@ -5,7 +5,7 @@ from scipy.spatial.transform import Rotation
 
 from diffumatch import prepare_shape
 from diffumatch.align import (candidate_rotations, estimate_rotation, orientation_score, plausible_rotations,
-                              probe_rotation, procrustes_rotation, robust_rotation)
+                              polish_rotation, probe_rotation, procrustes_rotation, robust_rotation)
 
 
 def _angle_deg(A, B):
@@ -49,6 +49,31 @@ def test_robust_fit_ignores_pairs_that_moved():
     assert _angle_deg(procrustes_rotation(pts, tgt, w), R) > 10.0
     assert _angle_deg(robust_rotation(pts, tgt, w), R) < 1.0
     assert np.allclose(robust_rotation(pts, tgt, w, iterations=0), procrustes_rotation(pts, tgt, w))
+
+
+def test_polish_turns_a_tilted_rotation_onto_the_right_one(small_creature):
+    # from a rotation 25 degrees off, the fast map of a rigid copy is still right, so one
+    # refit through it finds the rotation; the map from there is settled and not run again
+    from diffumatch.pipeline import MatchSettings, ini_zoomout
+
+    v, f = small_creature
+    R = Rotation.from_euler("xyz", [50, -120, 25], degrees=True).as_matrix()
+    src, tgt = prepare_shape(v, f, k=60), prepare_shape(v @ R.T, f, k=60)
+    runs = []
+
+    def run(k, Q):
+        runs.append(k)
+        return ini_zoomout(src, tgt, "resolvent", MatchSettings(k_final=40), source_rotation=Q)
+
+    tilt = Rotation.from_euler("y", 25, degrees=True).as_matrix() @ R
+    kept, polish = polish_rotation(run(0, tilt), tilt, run, src, tgt, rounds=4, min_deg=1.0)
+    assert runs == [0, 1] and len(polish) == 2 and kept == 1
+    assert abs(polish[0]["turn_deg"] - 25.0) < 1.0 and polish[1]["turn_deg"] < 1.0
+    assert _angle_deg(polish[kept]["rotation"], R) < 1.0
+    assert polish[kept]["coverage"] >= polish[0]["coverage"]
+    runs.clear()
+    kept, polish = polish_rotation(run(0, R), R, run, src, tgt, rounds=4, min_deg=1.0)
+    assert runs == [0] and kept == 0 and len(polish) == 1
 
 
 def test_mirrored_copy_is_detected_as_mirrored(small_creature):

@@ -247,6 +247,42 @@ def race_runners_up(first, alignment: Alignment, run, source: PreparedShape, tar
     return winner, runs
 
 
+def polish_rotation(first, rotation: np.ndarray, run, source: PreparedShape, target: PreparedShape,
+                    *, rounds: int, min_deg: float, robust_iterations: int = 5) -> tuple[int, list]:
+    """Refit the kept rotation through its own real map, up to ``rounds`` times.
+
+    The candidates were refined through cheap maps, which a large pose change leaves tilted:
+    on rotated FAUST_r 081 -> 098 the race kept a rotation 35.5 degrees off. A real map is
+    right on more of the body, so a robust rigid fit through it (:func:`robust_rotation`,
+    every target vertex weighted by its area) turns the source nearer the right rotation; the
+    map from there is better again. Each round fits through the latest run's map and runs the
+    method from the fit. It stops early when a fit turns the source by less than ``min_deg``
+    (the map has settled). Refits through maps of non-isometric pairs can also move off, so
+    the run whose map reaches the most of the source is kept (:func:`map_coverage`, as the
+    race judges; of equal ones the later).
+
+    Args:
+        first: the result (``p2p`` (n_T,) attribute) of the run from ``rotation`` (3, 3).
+        run: ``run(k, rotation) -> result`` of the same kind, for polish round k = 1, 2, ...
+    Returns:
+        (kept, runs): the index of the kept run, and per run (the first's first) a dict with
+        its ``rotation``, ``result``, ``coverage`` and ``turn_deg``, the angle of the fit made
+        from its map (0 for the last run when all ``rounds`` ran: no fit followed it).
+    """
+    runs = [{"rotation": rotation, "result": first, "coverage": map_coverage(source, first.p2p)}]
+    for k in range(1, rounds + 1):
+        last = runs[-1]
+        R = robust_rotation(source.verts[last["result"].p2p], target.verts, target.mass, robust_iterations)
+        last["turn_deg"] = rotation_angle_deg(last["rotation"], R)
+        if last["turn_deg"] < min_deg:
+            break
+        result = run(k, R)
+        runs.append({"rotation": R, "result": result, "coverage": map_coverage(source, result.p2p)})
+    runs[-1].setdefault("turn_deg", 0.0)
+    coverage = np.array([r["coverage"] for r in runs])
+    return int(np.flatnonzero(coverage == coverage.max())[-1]), runs  # a tie goes to the later fit
+
+
 def rotation_angle_deg(A: np.ndarray, B: np.ndarray) -> float:
     """Angle (degrees) of the rotation taking A to B."""
     return float(np.degrees(np.arccos(np.clip((np.trace(A.T @ B) - 1.0) / 2.0, -1.0, 1.0))))

@@ -31,6 +31,8 @@ def _settings(args):
         s.align_race_by = args.align_race_by
     if getattr(args, "align_fast_race", None) is not None:
         s.align_fast_race = args.align_fast_race
+    if getattr(args, "align_polish", None) is not None:
+        s.align_polish = args.align_polish
     if getattr(args, "mask_estimator", None):
         s.mask_estimator = args.mask_estimator
     for item in getattr(args, "zs", None) or []:
@@ -269,6 +271,9 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--align-fast-race", type=int, default=None, metavar="N",
                         help="fast modes with --align auto: the best N candidate rotations race by their maps "
                              "(default %d; 1 turns it off)" % MatchSettings.align_fast_race)
+        sp.add_argument("--align-polish", type=int, default=None, metavar="N",
+                        help="fast modes with --align auto: refit the kept rotation through its own map up to "
+                             "N times (default %d; 0 turns it off)" % MatchSettings.align_polish)
         sp.add_argument("--align-race-by", default=None, choices=list(RACE_CRITERIA),
                         help="how the race judges the final maps (default %s)" % MatchSettings.align_race_by)
         sp.add_argument("--no-mirror-check", action="store_true",

@@ -60,6 +60,8 @@ class MatchSettings:
     align_race_by: str = "coverage"  # how the race judges the final maps (align.race_runners_up)
     align_fast_race: int = 3       # fast modes: the best this many refined candidates race (1: off)
     align_race_k: int = 60         # fast modes: the race compares maps refined to this size
+    align_polish: int = 3          # fast modes: rigid refits of the race winner through its own map (0: off)
+    align_polish_min_deg: float = 3.0  # fast modes: stop polishing when a refit turns the source by less
     mirror_check: bool = True      # replace a clearly mirrored map by its composition with the source's symmetry
     net: FeatureNetSettings = field(default_factory=FeatureNetSettings)
     seed: int = 0
@@ -87,6 +89,9 @@ class Correspondence:
             ``MatchSettings.align_race_k``): per run, the first's first, a dict with its map
             ``p2p`` (n_T,), its ``distortion``, ``orientation`` and ``coverage``;
             align_race_winner: the index of the run kept.
+        align_polish: fast modes with alignment: per polish run (the race winner's first; see
+            align.polish_rotation) its map's ``coverage`` and ``turn_deg``, the turn of the refit
+            made from it; align_polish_kept: the index of the run kept.
     """
 
     p2p: np.ndarray
@@ -100,6 +105,8 @@ class Correspondence:
     snapshots: dict = field(default_factory=dict)
     align_race: list = field(default_factory=list)
     align_race_winner: int = 0
+    align_polish: list = field(default_factory=list)
+    align_polish_kept: int = 0
 
 
 def shape_coefficients(net, shape: PreparedShape, k: int, device, rotation: np.ndarray | None = None) -> torch.Tensor:
@@ -276,15 +283,17 @@ def _run_and_race(source, target, method, settings: MatchSettings, prior, rotati
         def report(stage, frac):
             if progress:
                 fraction = base + (1.0 - base) * share * (k + frac) / n_slots
-                progress(stage if k == 0 else f"runner-up orientation: {stage}", fraction)
+                what = "" if k == 0 else "runner-up orientation: " if k <= len(runners_up) else "polishing the rotation: "
+                progress(what + stage, fraction)
         return report
 
     if method == "diffumatch":
         def run(k, R):
             return zero_shot(source, target, settings, prior, run_progress(k, 1 + len(runners_up)), should_cancel, R)
-    elif runners_up:
+    elif runners_up or (alignment is not None and settings.align_polish > 0):
+        slots = 1 + len(runners_up) + settings.align_polish
         return _race_fast(source, target, method[len("ini-zoomout-"):], settings, prior, alignment,
-                          lambda k: run_progress(k, 1 + len(runners_up), share=0.3), progress, base, should_cancel)
+                          lambda k: run_progress(k, slots, share=0.3), progress, base, should_cancel)
     else:
         def run(k, R):
             return ini_zoomout(source, target, method[len("ini-zoomout-"):], settings, run_progress(k, 1),
@@ -320,8 +329,10 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
     the target's descriptors are computed once. The winner's ZoomOut then goes on to
     ``k_final``. ZoomOut's schedule does not depend on where it ends, so the result is the
     method's map from the winning rotation, as :func:`ini_zoomout` from that rotation gives it.
+    Before that, with ``settings.align_polish`` > 0, the winner's rotation is refitted
+    through its own map (:func:`~diffumatch.align.polish_rotation`, maps of the race's size).
     """
-    from .align import race_runners_up
+    from .align import polish_rotation, race_runners_up
 
     s = settings
     t0 = time.perf_counter()
@@ -340,7 +351,19 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
     out.timings = {**out.timings, "align_race": time.perf_counter() - t0 - sum(out.timings.values())}
     out.timings["descriptors"] += t_target
     out.rotation = race[winner]["rotation"]
-    _record_race(out, race, winner)
+    if alignment.runners_up:
+        _record_race(out, race, winner)
+    if s.align_polish > 0:
+        t0 = time.perf_counter()
+        n_race = len(alignment.runners_up)
+        kept, polish = polish_rotation(out, out.rotation, lambda k, R: run(n_race + k, R), source, target,
+                                       rounds=s.align_polish, min_deg=s.align_polish_min_deg)
+        timings, align_race, race_winner = out.timings, out.align_race, out.align_race_winner
+        out, out.rotation = polish[kept]["result"], polish[kept]["rotation"]
+        out.timings, out.align_race, out.align_race_winner = timings, align_race, race_winner
+        out.timings["align_polish"] = time.perf_counter() - t0
+        out.align_polish = [{"coverage": r["coverage"], "turn_deg": r["turn_deg"]} for r in polish]
+        out.align_polish_kept = kept
     if race_settings.k_final < s.k_final:
         t0 = time.perf_counter()
 

@@ -198,6 +198,9 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
                                        "error_x100": round(float(landmark_errors(r["p2p"]).mean() * 100), 4)}
                                       for r in corr.align_race],
                        "align_race_winner": corr.align_race_winner} if corr.align_race else {}),
+                   **({"align_polish": [{"coverage": round(r["coverage"], 4), "turn_deg": round(r["turn_deg"], 2)}
+                                        for r in corr.align_polish],
+                       "align_polish_kept": corr.align_polish_kept} if corr.align_polish else {}),
                    **probe,
                    "timings": {k: round(v, 4) for k, v in corr.timings.items()},
                    "pck": pck_curve(errs, PCK_THRESHOLDS).round(4).tolist()}
@@ -236,6 +239,10 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
     if races:  # full mode: pairs whose close runner-up was run to the end, and how often it won
         summary["align_raced_pairs"] = len(races)
         summary["align_race_changed_pairs"] = int(sum(r.get("align_race_winner", 0) != 0 for r in races))
+    polished = [r for r in records if "align_polish" in r]
+    if polished:  # fast modes: pairs whose polish ran at least one refit, and whose kept rotation it changed
+        summary["align_polish_runs_per_pair"] = float(np.mean([len(r["align_polish"]) - 1 for r in polished]))
+        summary["align_polish_changed_pairs"] = int(sum(r["align_polish_kept"] != 0 for r in polished))
     if snap_keys:
         summary["snapshot_mean_error_x100"] = {k: float(np.mean([r["snapshots"][k] for r in records
                                                                  if k in r.get("snapshots", {})])) for k in snap_keys}
