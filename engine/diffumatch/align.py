@@ -23,7 +23,10 @@ the source such that ``R @ x_source`` is expressed in the target's frame:
    wins; with ``n_race`` > 1 the next distinct ones come back as runners-up, which the
    fast modes race by the coverage of their real maps (:func:`race_runners_up`,
    ``MatchSettings.align_fast_race``): the cheap maps of a person's front/back swap can be
-   less distorted than the right candidate's.
+   less distorted than the right candidate's;
+4. the fast modes then refit the winner's rotation through its real map, a few times
+   (:func:`polish_rotation`, ``MatchSettings.align_polish``): cheap maps leave a large pose
+   change tilted, and a real map is right on more of the body.
 
 The properness residual ``||C_raw - C_proper||^2 / ||C_raw||^2`` scored the candidates
 before; on articulated pairs it stays near 1 for every candidate and picked a wrong one
