@@ -344,23 +344,23 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
         return ini_zoomout(source, target, kind, race_settings, race_progress(k), should_cancel, prior, R, A_t)
 
     t0 = time.perf_counter()
-    winner, race = race_runners_up(run(0, alignment.rotation), alignment, run, source, target,
-                                   by=s.align_race_by)
-    out = race[winner]["result"]
-    # the race's own cost is the losers' runs and the judging; the winner's run is the start of its map
-    out.timings = {**out.timings, "align_race": time.perf_counter() - t0 - sum(out.timings.values())}
-    out.timings["descriptors"] += t_target
-    out.rotation = race[winner]["rotation"]
+    out = run(0, alignment.rotation)
+    out.rotation = alignment.rotation
     if alignment.runners_up:
+        winner, race = race_runners_up(out, alignment, run, source, target, by=s.align_race_by)
+        out = race[winner]["result"]
+        # the race's own cost is the losers' runs and the judging; the winner's run is the start of its map
+        out.timings = {**out.timings, "align_race": time.perf_counter() - t0 - sum(out.timings.values())}
+        out.rotation = race[winner]["rotation"]
         _record_race(out, race, winner)
+    out.timings["descriptors"] += t_target
     if s.align_polish > 0:
         t0 = time.perf_counter()
         n_race = len(alignment.runners_up)
         kept, polish = polish_rotation(out, out.rotation, lambda k, R: run(n_race + k, R), source, target,
                                        rounds=s.align_polish, min_deg=s.align_polish_min_deg)
-        timings, align_race, race_winner = out.timings, out.align_race, out.align_race_winner
-        out, out.rotation = polish[kept]["result"], polish[kept]["rotation"]
-        out.timings, out.align_race, out.align_race_winner = timings, align_race, race_winner
+        best = polish[kept]["result"]  # its map replaces the winner's; the winner keeps its records
+        out.p2p, out.fmap, out.fmap_init, out.rotation = best.p2p, best.fmap, best.fmap_init, polish[kept]["rotation"]
         out.timings["align_polish"] = time.perf_counter() - t0
         out.align_polish = [{"coverage": r["coverage"], "turn_deg": r["turn_deg"]} for r in polish]
         out.align_polish_kept = kept

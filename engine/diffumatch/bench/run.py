@@ -240,7 +240,7 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
         summary["align_raced_pairs"] = len(races)
         summary["align_race_changed_pairs"] = int(sum(r.get("align_race_winner", 0) != 0 for r in races))
     polished = [r for r in records if "align_polish" in r]
-    if polished:  # fast modes: pairs whose polish ran at least one refit, and whose kept rotation it changed
+    if polished:  # fast modes with alignment: polish runs per pair, and pairs whose kept rotation it changed
         summary["align_polish_runs_per_pair"] = float(np.mean([len(r["align_polish"]) - 1 for r in polished]))
         summary["align_polish_changed_pairs"] = int(sum(r["align_polish_kept"] != 0 for r in polished))
     if snap_keys:
