@@ -125,3 +125,34 @@ def test_early_stop_on_a_calm_map(pair, prior):
     assert [h.get("map_change") for h in res.history][2::2] == [0.0, 0.0]
     moving = optimise_pair(*pair, prior, small(iterations=8, lr=1e-2, mask_every=2, stop_tol=1e-9, min_iterations=2))
     assert moving.steps == 8 and sorted(moving.snapshots) == [8]
+
+
+def test_float64_loop_tracks_the_float32_one(pair, prior):
+    """The double-precision ablation runs the same optimisation from the same network and hands
+    float32 maps to the pipeline. (64 descriptors: with as few as the 30 basis functions the
+    unregularised solve is too ill-conditioned for the precisions to agree.)"""
+    wide = FeatureNetSettings(width=32, out=64, blocks=2, k_eig=60)
+    single = optimise_pair(*pair, prior, small(iterations=2, net=wide))
+    double = optimise_pair(*pair, prior, small(iterations=2, net=wide, dtype="float64"))
+    assert double.C12.dtype == torch.float32 and double.A_src.dtype == torch.float32
+    assert all(r.dtype == torch.float32 for r, _ in double.snapshots.values())
+    h32, h64 = single.history[0]["proper"], double.history[0]["proper"]
+    assert abs(h64 - h32) < 0.02 * h32
+    assert float((double.C12 - single.C12).norm() / single.C12.norm()) < 0.25
+    with pytest.raises(ValueError, match="dtype"):
+        optimise_pair(*pair, prior, small(dtype="float16"))
+
+
+def test_per_direction_denoiser_calls_see_one_map_each(pair, prior):
+    calls = []
+
+    def counting(x, sigma):
+        calls.append(x.shape[0])
+        return prior(x, sigma)
+
+    optimise_pair(*pair, counting, small(iterations=1, mask_samples=16))
+    batched, calls[:] = list(calls), []
+    res = optimise_pair(*pair, counting, small(iterations=1, mask_samples=16, batch_directions=False))
+    # masks: 16 noisy copies of both maps; SDS: one draw of each; then the final masked map's mask
+    assert batched == [32, 2, 16]
+    assert calls == [16, 16, 1, 1, 16] and np.isfinite(res.history[0]["total"])

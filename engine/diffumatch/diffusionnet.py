@@ -127,9 +127,9 @@ class FeatureNetSettings:
                                    n_blocks=self.blocks, k_eig=self.k_eig, dropout=self.dropout)
 
 
-def xyz_features(shape, device="cpu", rotation=None) -> torch.Tensor:
+def xyz_features(shape, device="cpu", rotation=None, dtype=None) -> torch.Tensor:
     """(n, 3) XYZ input features of a PreparedShape, optionally rotated (``x -> R x``, R (3, 3))."""
-    x = shape.torch_ops(device)["verts"]
+    x = shape.torch_ops(device, dtype)["verts"]
     if rotation is not None:
         x = x @ torch.as_tensor(rotation.T, dtype=x.dtype, device=x.device)
     return x

@@ -58,6 +58,11 @@ class ZeroShotSettings:
     stop_tol: float = 0.0
     stop_patience: int = 2
     min_iterations: int = 20
+    # speed ablations (docs/BENCHMARKS.md, "Speed ablations"): "float64" runs the loop in double
+    # precision (the denoiser still sees float32); batch_directions=False calls the denoiser
+    # once per direction instead of once for both maps
+    dtype: str = "float32"
+    batch_directions: bool = True
 
 
 @dataclass
@@ -105,7 +110,8 @@ def _proper_map(C_reg: torch.Tensor, ops_src, ops_tgt, k_end: int, step: int) ->
 
 
 def _sds_loss(C_raw: torch.Tensor, prior, s: ZeroShotSettings, gen: torch.Generator) -> torch.Tensor:
-    """Score-distillation loss on |C_raw|, C_raw (2, k, k) (both directions); no gradient reaches D.
+    """Score-distillation loss on |C_raw|, C_raw (B, k, k) (B = 2: both directions, one
+    denoiser call); no gradient reaches D.
 
     ``"abs"``: x = |C| + sigma n with sigma log-uniform in ``sds_sigma``, one noise draw per map;
     the loss ``w/2 ||(|C| - sg(D(x, sigma)))||^2`` has gradient ``w (|C| - D)``, the SDS direction
@@ -116,22 +122,22 @@ def _sds_loss(C_raw: torch.Tensor, prior, s: ZeroShotSettings, gen: torch.Genera
     is a penalty pulling negative coefficients to zero.
     """
     X = C_raw.abs()
-    dev = C_raw.device
+    dev, n = C_raw.device, C_raw.shape[0]
     if s.sds_style == "reference":
         b = s.sds_batch
-        sigma = 0.01 + torch.rand(b * 2, device=dev, generator=gen)
-        noisy = X.detach().repeat(b, 1, 1) + sigma[:, None, None] * torch.randn((b * 2,) + X.shape[1:], generator=gen,
+        sigma = 0.01 + torch.rand(b * n, device=dev, generator=gen)
+        noisy = X.detach().repeat(b, 1, 1) + sigma[:, None, None] * torch.randn((b * n,) + X.shape[1:], generator=gen,
                                                                               device=dev)
         with torch.no_grad():
-            D = prior(noisy[:, None], sigma)[:, 0].reshape(b, 2, *X.shape[1:])
+            D = prior(noisy[:, None].float(), sigma.float())[:, 0].reshape(b, n, *X.shape[1:]).to(X.dtype)
             g = (X.detach()[None] - D).mean(0)
             target = C_raw.detach() - s.lr * g
         return ((X - target) ** 2).sum(dim=(1, 2)).mean()
     log_lo, log_hi = math.log(s.sds_sigma[0]), math.log(s.sds_sigma[1])
-    sigma = torch.exp(torch.empty(2, device=dev).uniform_(log_lo, log_hi, generator=gen))
+    sigma = torch.exp(torch.empty(n, device=dev).uniform_(log_lo, log_hi, generator=gen))
     with torch.no_grad():
         noisy = X.detach() + sigma[:, None, None] * torch.randn(X.shape, generator=gen, device=dev)
-        target = prior(noisy[:, None], sigma)[:, 0]
+        target = prior(noisy[:, None].float(), sigma.float())[:, 0].to(X.dtype)
     w = 1.0 / sigma
     return 0.5 * (w[:, None, None] * (X - target) ** 2).sum(dim=(1, 2)).mean()
 
@@ -149,12 +155,25 @@ def optimise_pair(source: PreparedShape, target: PreparedShape, prior, settings:
 
     s, dev = settings, settings.device
     torch.manual_seed(s.seed)
-    net = s.net.build(s.seed).to(dev)
+    if s.dtype not in ("float32", "float64"):
+        raise ValueError(f"unknown zero-shot dtype '{s.dtype}' (float32, float64)")
+    dtype = getattr(torch, s.dtype)
+    net = s.net.build(s.seed).to(dev, dtype)
     net.train()
     opt = torch.optim.Adam(net.parameters(), lr=s.lr)
     gen = torch.Generator(device=dev).manual_seed(s.seed)
-    ops_s, ops_t = source.torch_ops(dev), target.torch_ops(dev)
-    x_s, x_t = xyz_features(source, dev, source_rotation), xyz_features(target, dev)
+    ops_s, ops_t = source.torch_ops(dev, dtype), target.torch_ops(dev, dtype)
+    x_s, x_t = xyz_features(source, dev, source_rotation, dtype), xyz_features(target, dev, dtype=dtype)
+
+    def masks_of(C_abs):  # (2, k, k) -> (2, k, k) distilled masks, no gradient
+        if s.batch_directions:
+            return distill_mask(prior, C_abs, s.mask_sigma, s.mask_samples, generator=gen)
+        return torch.stack([distill_mask(prior, C, s.mask_sigma, s.mask_samples, generator=gen) for C in C_abs])
+
+    def sds_of(C):  # (2, k, k) -> scalar: the mean SDS loss of both directions
+        if s.batch_directions:
+            return _sds_loss(C, prior, s, gen)
+        return torch.stack([_sds_loss(C[i:i + 1], prior, s, gen) for i in range(len(C))]).mean()
     prof = {"descriptors": 0.0, "backward": 0.0, "masks": 0.0, "proper_zoomout": 0.0, "sds": 0.0}
     history, snapshots = [], {}
     t_start = time.perf_counter()
@@ -183,7 +202,7 @@ def optimise_pair(source: PreparedShape, target: PreparedShape, prior, settings:
                     if s.proper_from == "raw":
                         C_reg12, C_reg21 = C_raw.detach()
                     else:
-                        masks = distill_mask(prior, C_raw.detach().abs(), s.mask_sigma, s.mask_samples, generator=gen)
+                        masks = masks_of(C_raw.detach().abs())
                         C_reg12 = fmaps.solve_masked_fmap(A_s.detach(), A_t.detach(), masks[0], s.lam)
                         C_reg21 = fmaps.solve_masked_fmap(A_t.detach(), A_s.detach(), masks[1], s.lam)
                 prof["masks"] += time.perf_counter() - t0
@@ -197,7 +216,7 @@ def optimise_pair(source: PreparedShape, target: PreparedShape, prior, settings:
             total = total + s.w_proper * l_proper
         if "sds" in s.losses:
             t0 = time.perf_counter()
-            l_sds = _sds_loss(C_raw, prior, s, gen)
+            l_sds = sds_of(C_raw)
             losses["sds"] = float(l_sds.detach())
             total = total + s.w_sds * l_sds
             prof["sds"] += time.perf_counter() - t0
@@ -219,5 +238,7 @@ def optimise_pair(source: PreparedShape, target: PreparedShape, prior, settings:
             snapshots[steps] = _current_maps(net, x_s, x_t, ops_s, ops_t, prior, s, steps)[2:]
     A_s, A_t, C_raw, C_masked = _current_maps(net, x_s, x_t, ops_s, ops_t, prior, s, steps)
     snapshots[steps] = (C_raw, C_masked)
+    snapshots = {n: (r.float(), m.float()) for n, (r, m) in snapshots.items()}  # the pipeline works in float32
     C12 = C_raw if s.final_map == "raw" else C_masked
-    return ZeroShotResult(A_s, A_t, C12, history, time.perf_counter() - t_start, prof, snapshots, steps)
+    return ZeroShotResult(A_s.float(), A_t.float(), C12.float(), history, time.perf_counter() - t_start, prof,
+                          snapshots, steps)
