@@ -174,6 +174,32 @@ def test_full_mode_match_races_the_runner_up(small_creature):
     assert off.align_race == []
 
 
+def test_full_mode_polish_reruns_from_the_refit_and_keeps_the_kept_runs_map(small_creature):
+    from diffumatch.diffusionnet import FeatureNetSettings
+    from diffumatch.pipeline import MatchSettings, match
+    from diffumatch.zeroshot import ZeroShotSettings
+
+    v, f = _elongated(small_creature)
+    R = Rotation.from_euler("xyz", [50, -120, 25], degrees=True).as_matrix()
+    src, tgt = prepare_shape(v, f, k=60), prepare_shape(v @ R.T, f, k=60)
+    zs = ZeroShotSettings(iterations=2, net=FeatureNetSettings(k_eig=60))
+    settings = MatchSettings(zero_shot=zs, align="auto", align_race_ratio=0.0, align_polish_full=2,
+                             align_polish_min_deg=0.0)  # every refit turns by more: both rounds run
+    stages = []
+    out = match(src, tgt, "diffumatch", settings, progress=lambda s, fr: stages.append((s, fr)))
+    assert len(out.align_polish) == 3 and "align_polish" in out.timings
+    assert all(r["p2p"].shape == (tgt.n_verts,) for r in out.align_polish)  # each run's map, for the bench
+    assert np.array_equal(out.align_polish[out.align_polish_kept]["p2p"], out.p2p)
+    assert {s for s, _ in stages if s.startswith("polishing the rotation: ")}  # the polish runs are whole runs
+    fractions = [fr for _, fr in stages]
+    assert fractions == sorted(fractions) and max(fractions) <= 1.0
+    # the result is the kept run's: the method from the kept rotation gives the same map
+    again = match(src, tgt, "diffumatch", MatchSettings(zero_shot=zs), source_rotation=out.rotation)
+    assert np.array_equal(again.p2p, out.p2p)
+    assert match(src, tgt, "diffumatch", MatchSettings(zero_shot=zs, align="auto", align_race_ratio=0.0)
+                 ).align_polish == []  # off by default
+
+
 def test_fast_mode_races_distinct_candidates_and_keeps_the_winners_rotation(small_creature):
     from diffumatch.pipeline import MatchSettings, match
 

@@ -33,6 +33,8 @@ def _settings(args):
         s.align_fast_race = args.align_fast_race
     if getattr(args, "align_polish", None) is not None:
         s.align_polish = args.align_polish
+    if getattr(args, "align_polish_full", None) is not None:
+        s.align_polish_full = args.align_polish_full
     if getattr(args, "mask_estimator", None):
         s.mask_estimator = args.mask_estimator
     for item in getattr(args, "zs", None) or []:
@@ -47,6 +49,18 @@ def _number_or_text(text: str):
         except ValueError:
             pass
     return text
+
+
+def _shard(text: str) -> tuple[int, int]:
+    """'K/N' -> (K, N) with 0 <= K < N."""
+    k, sep, n = text.partition("/")
+    try:
+        k, n = int(k), int(n)
+    except ValueError:
+        k, n = -1, 0
+    if not sep or not 0 <= k < n:
+        raise argparse.ArgumentTypeError(f"expected K/N with 0 <= K < N, not {text!r}")
+    return k, n
 
 
 def set_zero_shot_option(zs, item: str) -> None:
@@ -121,13 +135,13 @@ def cmd_bench(args) -> int:
     label = (args.method + ("-rotated" if args.rotate_target is not None else "")
              + ("-gtaligned" if args.gt_align else "") + ("-mirrorprobe" if args.mirror_probe else "")
              + (f"@{args.tag}" if args.tag else ""))
-    suffix = f"-limit{args.limit}" if args.limit else ""
+    suffix = (f"-limit{args.limit}" if args.limit else "") + (f"-shard{args.shard[0]}of{args.shard[1]}" if args.shard else "")
     out = args.out or os.path.join("bench_out", f"{ds_name}__{label}{suffix}")
     summary = run_benchmark(args.data, args.method, out, protocol=args.pairs, limit=args.limit,
                             settings=_settings(args), cache_dir=args.cache, resume=args.resume,
                             show_progress=not args.quiet, rotate_target=args.rotate_target,
                             snapshot_eval=args.snapshot_eval, gt_align=args.gt_align,
-                            mirror_probe=args.mirror_probe)
+                            mirror_probe=args.mirror_probe, shard=args.shard)
     summary["method"] = label
     summary["command"] = "diffumatch " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     write_json(os.path.join(out, "summary.json"), summary)
@@ -274,6 +288,9 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--align-polish", type=int, default=None, metavar="N",
                         help="fast modes with --align auto: refit the kept rotation through its own map up to "
                              "N times (default %d; 0 turns it off)" % MatchSettings.align_polish)
+        sp.add_argument("--align-polish-full", type=int, default=None, metavar="N",
+                        help="full mode with --align auto: the same refits through its final map, each a whole "
+                             "run (default %d; 0 turns it off)" % MatchSettings.align_polish_full)
         sp.add_argument("--align-race-by", default=None, choices=list(RACE_CRITERIA),
                         help="how the race judges the final maps (default %s)" % MatchSettings.align_race_by)
         sp.add_argument("--no-mirror-check", action="store_true",
@@ -294,6 +311,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--method", required=True, choices=list(METHODS))
     b.add_argument("--pairs", default=None, help="unordered | within-class | FILE of 'source target' lines")
     b.add_argument("--limit", type=int, default=None, help="first N pairs in protocol order")
+    b.add_argument("--shard", type=_shard, default=None, metavar="K/N",
+                   help="only the pairs whose protocol index is K mod N (N processes, each with its own --out; "
+                        "concatenate their pairs.jsonl and run again with --resume for the whole summary)")
     b.add_argument("--out", default=None, help="output folder (pairs.jsonl, summary.json, pck.png)")
     b.add_argument("--docs", default="docs", help="folder of BENCHMARKS.md and bench/*.json ('' to skip)")
     b.add_argument("--resume", action="store_true", help="skip pairs already in OUT/pairs.jsonl")

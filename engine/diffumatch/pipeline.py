@@ -61,7 +61,8 @@ class MatchSettings:
     align_fast_race: int = 3       # fast modes: the best this many refined candidates race (1: off)
     align_race_k: int = 60         # fast modes: the race compares maps refined to this size
     align_polish: int = 3          # fast modes: rigid refits of the race winner through its own map (0: off)
-    align_polish_min_deg: float = 3.0  # fast modes: stop polishing when a refit turns the source by less
+    align_polish_min_deg: float = 3.0  # stop polishing when a refit turns the source by less
+    align_polish_full: int = 0     # full mode: the same refits through its final map, each a whole run (0: off)
     mirror_check: bool = True      # replace a clearly mirrored map by its composition with the source's symmetry
     net: FeatureNetSettings = field(default_factory=FeatureNetSettings)
     seed: int = 0
@@ -89,9 +90,11 @@ class Correspondence:
             ``MatchSettings.align_race_k``): per run, the first's first, a dict with its map
             ``p2p`` (n_T,), its ``distortion``, ``orientation`` and ``coverage``;
             align_race_winner: the index of the run kept.
-        align_polish: fast modes with alignment: per polish run (the race winner's first; see
-            align.polish_rotation) its map's ``coverage`` and ``turn_deg``, the turn of the refit
-            made from it; align_polish_kept: the index of the run kept.
+        align_polish: with alignment and a polish (fast modes: ``MatchSettings.align_polish``, full
+            mode: ``align_polish_full``): per polish run (the race winner's first; see
+            align.polish_rotation) its map ``p2p`` (n_T,; fast modes: refined to the race's size),
+            the map's ``coverage`` and ``turn_deg``, the turn of the refit made from it;
+            align_polish_kept: the index of the run kept.
     """
 
     p2p: np.ndarray
@@ -287,9 +290,11 @@ def _run_and_race(source, target, method, settings: MatchSettings, prior, rotati
                 progress(what + stage, fraction)
         return report
 
+    polish_full = settings.align_polish_full if method == "diffumatch" and alignment is not None else 0
     if method == "diffumatch":
         def run(k, R):
-            return zero_shot(source, target, settings, prior, run_progress(k, 1 + len(runners_up)), should_cancel, R)
+            return zero_shot(source, target, settings, prior, run_progress(k, 1 + len(runners_up) + polish_full),
+                             should_cancel, R)
     elif runners_up or (alignment is not None and settings.align_polish > 0):
         slots = 1 + len(runners_up) + settings.align_polish
         return _race_fast(source, target, method[len("ini-zoomout-"):], settings, prior, alignment,
@@ -302,16 +307,32 @@ def _run_and_race(source, target, method, settings: MatchSettings, prior, rotati
     out = run(0, rotation)
     if rotation is not None:
         out.rotation = rotation
-    if not runners_up:
-        return out
-    from .align import race_runners_up
+    if runners_up:
+        from .align import race_runners_up
 
-    t1, first_timings = time.perf_counter(), out.timings
-    winner, race = race_runners_up(out, alignment, run, source, target, by=settings.align_race_by)
-    out, out.rotation = race[winner]["result"], race[winner]["rotation"]
-    out.timings = {**first_timings, "align_race": time.perf_counter() - t1}
-    _record_race(out, race, winner)
+        t1, first_timings = time.perf_counter(), out.timings
+        winner, race = race_runners_up(out, alignment, run, source, target, by=settings.align_race_by)
+        out, out.rotation = race[winner]["result"], race[winner]["rotation"]
+        out.timings = {**first_timings, "align_race": time.perf_counter() - t1}
+        _record_race(out, race, winner)
+    if polish_full > 0:
+        _polish(out, lambda k, R: run(len(runners_up) + k, R), source, target, polish_full,
+                settings.align_polish_min_deg)
     return out
+
+
+def _polish(out: Correspondence, run, source, target, rounds: int, min_deg: float) -> None:
+    """Refit ``out.rotation`` through its own map and re-run (:func:`~diffumatch.align.polish_rotation`);
+    the kept run's map and rotation replace ``out``'s, which keeps its other records."""
+    from .align import polish_rotation
+
+    t0 = time.perf_counter()
+    kept, polish = polish_rotation(out, out.rotation, run, source, target, rounds=rounds, min_deg=min_deg)
+    best = polish[kept]["result"]
+    out.p2p, out.fmap, out.fmap_init, out.rotation = best.p2p, best.fmap, best.fmap_init, polish[kept]["rotation"]
+    out.timings["align_polish"] = time.perf_counter() - t0
+    out.align_polish = [{"coverage": r["coverage"], "turn_deg": r["turn_deg"], "p2p": r["result"].p2p} for r in polish]
+    out.align_polish_kept = kept
 
 
 def _record_race(out: Correspondence, race: list, winner: int) -> None:
@@ -332,7 +353,7 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
     Before that, with ``settings.align_polish`` > 0, the winner's rotation is refitted
     through its own map (:func:`~diffumatch.align.polish_rotation`, maps of the race's size).
     """
-    from .align import polish_rotation, race_runners_up
+    from .align import race_runners_up
 
     s = settings
     t0 = time.perf_counter()
@@ -355,15 +376,8 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
         _record_race(out, race, winner)
     out.timings["descriptors"] += t_target
     if s.align_polish > 0:
-        t0 = time.perf_counter()
         n_race = len(alignment.runners_up)
-        kept, polish = polish_rotation(out, out.rotation, lambda k, R: run(n_race + k, R), source, target,
-                                       rounds=s.align_polish, min_deg=s.align_polish_min_deg)
-        best = polish[kept]["result"]  # its map replaces the winner's; the winner keeps its records
-        out.p2p, out.fmap, out.fmap_init, out.rotation = best.p2p, best.fmap, best.fmap_init, polish[kept]["rotation"]
-        out.timings["align_polish"] = time.perf_counter() - t0
-        out.align_polish = [{"coverage": r["coverage"], "turn_deg": r["turn_deg"]} for r in polish]
-        out.align_polish_kept = kept
+        _polish(out, lambda k, R: run(n_race + k, R), source, target, s.align_polish, s.align_polish_min_deg)
     if race_settings.k_final < s.k_final:
         t0 = time.perf_counter()
 

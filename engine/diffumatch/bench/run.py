@@ -103,7 +103,7 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
                   limit: int | None = None, settings: MatchSettings | None = None,
                   cache_dir: str | None = None, resume: bool = False, show_progress: bool = True,
                   rotate_target: int | None = None, snapshot_eval: bool = False,
-                  gt_align: bool = False, mirror_probe: bool = False) -> dict:
+                  gt_align: bool = False, mirror_probe: bool = False, shard: tuple[int, int] | None = None) -> dict:
     """Match every pair, write ``out_dir/pairs.jsonl``, ``summary.json`` and ``pck.png``.
 
     ``rotate_target``: a seed; each pair's target is rotated by a uniform random rotation
@@ -123,6 +123,11 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
     put through the check (:func:`~diffumatch.align.unmirror`); the record's error is that
     of the check's output, ``error_method_x100`` the method's own and ``error_mirrored_x100``
     the mirrored map's.
+
+    ``shard`` (k, n): only the pairs whose index in protocol order is k modulo n, so that n
+    processes can share a run (each with its own ``out_dir``; their ``pairs.jsonl`` files
+    concatenated and run again with ``resume`` give the whole run's summary). A pair's target
+    rotation depends on its protocol index, not on the shard.
 
     ``seconds`` per pair is the matching time with both shapes already prepared
     (bases come from the cache after a shape's first use; preparation is timed separately).
@@ -161,14 +166,17 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
     records = []
     mode = "a" if resume else "w"
     with open(jsonl, mode) as out:
-        for src, tgt in tqdm(pairs, desc=f"{ds.name} {method}", disable=not show_progress, unit="pair"):
+        for index, (src, tgt) in enumerate(tqdm(pairs, desc=f"{ds.name} {method}", disable=not show_progress,
+                                                unit="pair")):
+            if shard is not None and index % shard[1] != shard[0]:
+                continue
             if (src, tgt) in done:
                 rec = done[(src, tgt)]
                 records.append(rec)
                 continue
             S, T = shape(src), shape(tgt)
             if rotate_target is not None:
-                T = rotated_copy(ds.shapes[tgt], random_rotation(rotate_target, len(records)), cache_dir)
+                T = rotated_copy(ds.shapes[tgt], random_rotation(rotate_target, index), cache_dir)
             vts_s, vts_t = ds.vts(src), ds.vts(tgt)
             R_gt = ground_truth_rotation(S, T, vts_s, vts_t) if gt_align else None
             t0 = time.perf_counter()
@@ -198,7 +206,9 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
                                        "error_x100": round(float(landmark_errors(r["p2p"]).mean() * 100), 4)}
                                       for r in corr.align_race],
                        "align_race_winner": corr.align_race_winner} if corr.align_race else {}),
-                   **({"align_polish": [{"coverage": round(r["coverage"], 4), "turn_deg": round(r["turn_deg"], 2)}
+                   # per polish run, its map's error (fast modes: at the race's size, before the final ZoomOut)
+                   **({"align_polish": [{"coverage": round(r["coverage"], 4), "turn_deg": round(r["turn_deg"], 2),
+                                         "error_x100": round(float(landmark_errors(r["p2p"]).mean() * 100), 4)}
                                         for r in corr.align_polish],
                        "align_polish_kept": corr.align_polish_kept} if corr.align_polish else {}),
                    **probe,
@@ -240,9 +250,12 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
         summary["align_raced_pairs"] = len(races)
         summary["align_race_changed_pairs"] = int(sum(r.get("align_race_winner", 0) != 0 for r in races))
     polished = [r for r in records if "align_polish" in r]
-    if polished:  # fast modes with alignment: polish runs per pair, and pairs whose kept rotation it changed
+    if polished:  # with alignment: polish runs per pair, and pairs whose kept rotation it changed
         summary["align_polish_runs_per_pair"] = float(np.mean([len(r["align_polish"]) - 1 for r in polished]))
         summary["align_polish_changed_pairs"] = int(sum(r["align_polish_kept"] != 0 for r in polished))
+        if MODE_ALIASES.get(method, method) == "diffumatch":  # its first polish run is the unpolished final map
+            summary["mean_error_before_polish_x100"] = float(np.mean(
+                [r["align_polish"][0]["error_x100"] if "align_polish" in r else r["error_x100"] for r in records]))
     if snap_keys:
         summary["snapshot_mean_error_x100"] = {k: float(np.mean([r["snapshots"][k] for r in records
                                                                  if k in r.get("snapshots", {})])) for k in snap_keys}
