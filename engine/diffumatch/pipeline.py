@@ -328,11 +328,12 @@ def _polish(out: Correspondence, run, source, target, rounds: int, min_deg: floa
 
     t0 = time.perf_counter()
     kept, polish = polish_rotation(out, out.rotation, run, source, target, rounds=rounds, min_deg=min_deg)
+    # recorded before out (the first run's result) takes the kept run's map
+    out.align_polish = [{"coverage": r["coverage"], "turn_deg": r["turn_deg"], "p2p": r["result"].p2p} for r in polish]
+    out.align_polish_kept = kept
     best = polish[kept]["result"]
     out.p2p, out.fmap, out.fmap_init, out.rotation = best.p2p, best.fmap, best.fmap_init, polish[kept]["rotation"]
     out.timings["align_polish"] = time.perf_counter() - t0
-    out.align_polish = [{"coverage": r["coverage"], "turn_deg": r["turn_deg"], "p2p": r["result"].p2p} for r in polish]
-    out.align_polish_kept = kept
 
 
 def _record_race(out: Correspondence, race: list, winner: int) -> None:
