@@ -124,8 +124,9 @@ def test_bench_cli_end_to_end(tmp_path, small_creature):
     summary3 = json.load(open(tmp_path / "out3" / "summary.json"))
     assert summary3["align_wrong_pairs"] in (0, 1) and summary3["method"] == "ini-zoomout-resolvent-rotated"
     # a shard runs its own pairs, each with the target rotation of its protocol index
-    cmd4 = cmd3[:-2] + ["--shard", "0/2", "--out", str(tmp_path / "out4"), "--docs", ""]
-    subprocess.run(cmd4[:cmd4.index("--limit")] + cmd4[cmd4.index("--limit") + 2:], check=True, timeout=300)
+    cmd4 = cmd[:-2] + ["--rotate-target", "0", "--align", "auto", "--shard", "0/2", "--out", str(tmp_path / "out4"),
+                       "--docs", ""]
+    subprocess.run(cmd4, check=True, timeout=300)
     shard = [json.loads(x) for x in open(tmp_path / "out4" / "pairs.jsonl")]
     assert [(r["source"], r["target"]) for r in shard] == [("toy0", "toy1"), ("toy1", "toy2")]
     assert shard[0]["error_x100"] == rec["error_x100"] and shard[0]["align_error_deg"] == rec["align_error_deg"]

@@ -58,9 +58,9 @@ class ZeroShotSettings:
     stop_tol: float = 0.0
     stop_patience: int = 2
     min_iterations: int = 20
-    # speed ablations (docs/BENCHMARKS.md, "Speed choices, one at a time"): "float64" runs the loop in double
-    # precision (the denoiser still sees float32); batch_directions=False calls the denoiser
-    # once per direction instead of once for both maps
+    # speed ablations (docs/BENCHMARKS.md, "Speed choices, one at a time"): "float64" runs the
+    # loop in double precision (the denoiser still sees float32); batch_directions=False calls
+    # the denoiser once per direction instead of once for both maps
     dtype: str = "float32"
     batch_directions: bool = True
 

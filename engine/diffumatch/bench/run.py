@@ -188,11 +188,14 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
                 p2p_in = p2p_on_input_meshes(dataclasses.replace(corr, p2p=p2p_clean), S, T)
                 return geodesic_errors(p2p_in, vts_s, vts_t, geo)
 
+            def error_x100(p2p_clean):  # a recorded map's mean error, as the records round it
+                return round(float(landmark_errors(p2p_clean).mean() * 100), 4)
+
             scored, probe = corr.p2p, {}
             if mirror_probe:  # score the check's answer for a mirrored version of the map
                 probe, mirrored, scored = _mirror_probe(corr, S, T, settings)
-                probe["error_mirrored_x100"] = round(float(landmark_errors(mirrored).mean() * 100), 4)
-                probe["error_method_x100"] = round(float(landmark_errors(corr.p2p).mean() * 100), 4)
+                probe["error_mirrored_x100"] = error_x100(mirrored)
+                probe["error_method_x100"] = error_x100(corr.p2p)
             errs = landmark_errors(scored)
             error = float(errs.mean() * 100)
             rec = {"source": src, "target": tgt, "error_x100": error, "seconds": seconds,
@@ -203,12 +206,12 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
                    **({"align_race": [{"distortion": round(r["distortion"], 4),
                                        "orientation": round(r["orientation"], 4),
                                        "coverage": round(r["coverage"], 4),
-                                       "error_x100": round(float(landmark_errors(r["p2p"]).mean() * 100), 4)}
+                                       "error_x100": error_x100(r["p2p"])}
                                       for r in corr.align_race],
                        "align_race_winner": corr.align_race_winner} if corr.align_race else {}),
                    # per polish run, its map's error (fast modes: at the race's size, before the final ZoomOut)
                    **({"align_polish": [{"coverage": round(r["coverage"], 4), "turn_deg": round(r["turn_deg"], 2),
-                                         "error_x100": round(float(landmark_errors(r["p2p"]).mean() * 100), 4)}
+                                         "error_x100": error_x100(r["p2p"])}
                                         for r in corr.align_polish],
                        "align_polish_kept": corr.align_polish_kept} if corr.align_polish else {}),
                    **probe,
