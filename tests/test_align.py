@@ -184,7 +184,7 @@ def test_full_mode_polish_reruns_from_the_refit_and_keeps_the_kept_runs_map(smal
     src, tgt = prepare_shape(v, f, k=60), prepare_shape(v @ R.T, f, k=60)
     zs = ZeroShotSettings(iterations=2, net=FeatureNetSettings(k_eig=60))
     settings = MatchSettings(zero_shot=zs, align="auto", align_race_ratio=0.0, align_polish_full=2,
-                             align_polish_min_deg=0.0)  # every refit turns by more: both rounds run
+                             align_polish_full_min_deg=0.0)  # every refit turns by more: both rounds run
     stages = []
     out = match(src, tgt, "diffumatch", settings, progress=lambda s, fr: stages.append((s, fr)))
     assert len(out.align_polish) == 3 and "align_polish" in out.timings
@@ -196,6 +196,12 @@ def test_full_mode_polish_reruns_from_the_refit_and_keeps_the_kept_runs_map(smal
     assert {s for s, _ in stages if s.startswith("polishing the rotation: ")}  # the polish runs are whole runs
     fractions = [fr for _, fr in stages]
     assert fractions == sorted(fractions) and max(fractions) <= 1.0
+    # the first run fills the bar to its one slot of 1.25 (the polish has a quarter slot), after
+    # the alignment's 0.1; the two polish rounds fill half and a quarter of that quarter
+    main = [fr for s, fr in stages if not s.startswith(("polishing the rotation: ", "done"))]
+    polish = [fr for s, fr in stages if s.startswith("polishing the rotation: ")]
+    assert max(main) <= 0.1 + 0.9 / 1.25 + 1e-9 < min(polish)
+    assert max(polish) <= 0.1 + 0.9 * (1 + 0.25 * 0.75) / 1.25 + 1e-9
     # the result is the kept run's: the method from the kept rotation gives the same map
     again = match(src, tgt, "diffumatch", MatchSettings(zero_shot=zs), source_rotation=out.rotation)
     assert np.array_equal(again.p2p, out.p2p)

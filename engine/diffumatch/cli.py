@@ -35,6 +35,8 @@ def _settings(args):
         s.align_polish = args.align_polish
     if getattr(args, "align_polish_full", None) is not None:
         s.align_polish_full = args.align_polish_full
+    if getattr(args, "align_polish_full_min_deg", None) is not None:
+        s.align_polish_full_min_deg = args.align_polish_full_min_deg
     if getattr(args, "mask_estimator", None):
         s.mask_estimator = args.mask_estimator
     for item in getattr(args, "zs", None) or []:
@@ -291,6 +293,9 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--align-polish-full", type=int, default=None, metavar="N",
                         help="full mode with --align auto: the same refits through its final map, each a whole "
                              "run (default %d; 0 turns it off)" % MatchSettings.align_polish_full)
+        sp.add_argument("--align-polish-full-min-deg", type=float, default=None, metavar="DEG",
+                        help="full mode: stop polishing when a refit turns the source by less than DEG "
+                             "(default %g)" % MatchSettings.align_polish_full_min_deg)
         sp.add_argument("--align-race-by", default=None, choices=list(RACE_CRITERIA),
                         help="how the race judges the final maps (default %s)" % MatchSettings.align_race_by)
         sp.add_argument("--no-mirror-check", action="store_true",

@@ -63,6 +63,7 @@ class MatchSettings:
     align_polish: int = 3          # fast modes: rigid refits of the race winner through its own map (0: off)
     align_polish_min_deg: float = 3.0  # stop polishing when a refit turns the source by less
     align_polish_full: int = 0     # full mode: the same refits through its final map, each a whole run (0: off)
+    align_polish_full_min_deg: float = 10.0  # full mode's stop: turns of 3-8 degrees left its error within 0.1
     mirror_check: bool = True      # replace a clearly mirrored map by its composition with the source's symmetry
     net: FeatureNetSettings = field(default_factory=FeatureNetSettings)
     seed: int = 0
@@ -264,6 +265,8 @@ def zero_shot(source: PreparedShape, target: PreparedShape, settings: MatchSetti
                           "diffumatch", timings, snapshots=snaps)
 
 
+POLISH_FULL_SLOTS = 0.25  # the full mode's polish rounds' share of the progress bar, in runs (_run_and_race)
+
 METHODS = ("spatial-nearest", "ini-zoomout-laplacian", "ini-zoomout-resolvent", "ini-zoomout-diffmask",
            "diffumatch")
 MODE_ALIASES = {"laplacian": "ini-zoomout-laplacian", "resolvent": "ini-zoomout-resolvent",
@@ -282,19 +285,34 @@ def _run_and_race(source, target, method, settings: MatchSettings, prior, rotati
     runners_up = alignment.runners_up if alignment is not None else []
     base = 0.1 if alignment is not None else 0.0  # the alignment had the bar up to 0.1
 
-    def run_progress(k, n_slots, share=1.0):  # the runs share the rest of the bar: run k of n_slots
+    def run_progress(k, n_slots, share=1.0, start=None, width=1.0):
+        """The runs share the rest of the bar: run k fills slots [start, start + width) of n_slots."""
+        start = k if start is None else start
+
         def report(stage, frac):
             if progress:
-                fraction = base + (1.0 - base) * share * (k + frac) / n_slots
+                fraction = base + (1.0 - base) * share * (start + width * frac) / n_slots
                 what = "" if k == 0 else "runner-up orientation: " if k <= len(runners_up) else "polishing the rotation: "
                 progress(what + stage, fraction)
         return report
 
     polish_full = settings.align_polish_full if method == "diffumatch" and alignment is not None else 0
     if method == "diffumatch":
+        n_main = 1 + len(runners_up)
+        # Whether a polish run follows is known only from the kept map, and at the full mode's
+        # 10-degree stop few pairs need one (FAUST_r: 0.12 runs per pair). So the polish gets a
+        # quarter of a run's share of the bar, round j the j-th half of what is left of it: a
+        # pair that needs no polish jumps the last quarter slot, one that does moves on slowly.
+        n_slots = n_main + (POLISH_FULL_SLOTS if polish_full > 0 else 0.0)
+
         def run(k, R):
-            return zero_shot(source, target, settings, prior, run_progress(k, 1 + len(runners_up) + polish_full),
-                             should_cancel, R)
+            if k < n_main:
+                report = run_progress(k, n_slots)
+            else:
+                j = k - n_main  # polish round j + 1
+                report = run_progress(k, n_slots, start=n_main + POLISH_FULL_SLOTS * (1.0 - 0.5 ** j),
+                                      width=POLISH_FULL_SLOTS * 0.5 ** (j + 1))
+            return zero_shot(source, target, settings, prior, report, should_cancel, R)
     elif runners_up or (alignment is not None and settings.align_polish > 0):
         slots = 1 + len(runners_up) + settings.align_polish
         return _race_fast(source, target, method[len("ini-zoomout-"):], settings, prior, alignment,
@@ -317,7 +335,7 @@ def _run_and_race(source, target, method, settings: MatchSettings, prior, rotati
         _record_race(out, race, winner)
     if polish_full > 0:
         _polish(out, lambda k, R: run(len(runners_up) + k, R), source, target, polish_full,
-                settings.align_polish_min_deg)
+                settings.align_polish_full_min_deg)
     return out
 
 
