@@ -300,9 +300,9 @@ def _run_and_race(source, target, method, settings: MatchSettings, prior, rotati
     if method == "diffumatch":
         n_main = 1 + len(runners_up)
         # Whether a polish run follows is known only from the kept map, and at the full mode's
-        # 10-degree stop few pairs need one (FAUST_r: 0.12 runs per pair, SCAPE_a 0.7). So the polish gets a
-        # quarter of a run's share of the bar, round j the j-th half of what is left of it: a
-        # pair that needs no polish jumps the last quarter slot, one that does moves on slowly.
+        # 10-degree stop few pairs need one (FAUST_r: 0.12 runs per pair, SCAPE_a 0.7). So the
+        # polish rounds share a quarter of a run's slot, each round half of what is left of it:
+        # a pair that needs no polish jumps that quarter, one that does moves on slowly.
         n_slots = n_main + (POLISH_FULL_SLOTS if polish_full > 0 else 0.0)
 
         def run(k, R):
