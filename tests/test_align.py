@@ -191,7 +191,8 @@ def test_full_mode_polish_reruns_from_the_refit_and_keeps_the_kept_runs_map(smal
     assert all(r["p2p"].shape == (tgt.n_verts,) for r in out.align_polish)  # each run's map, for the bench
     assert np.array_equal(out.align_polish[out.align_polish_kept]["p2p"], out.p2p)
     # the first run's own map, not the kept one: the method from the first rotation gives it
-    first = match(src, tgt, "diffumatch", MatchSettings(zero_shot=zs, align="auto", align_race_ratio=0.0))
+    first = match(src, tgt, "diffumatch", MatchSettings(zero_shot=zs, align="auto", align_race_ratio=0.0,
+                                                        align_polish_full=0))
     assert np.array_equal(out.align_polish[0]["p2p"], first.p2p)
     assert {s for s, _ in stages if s.startswith("polishing the rotation: ")}  # the polish runs are whole runs
     fractions = [fr for _, fr in stages]
@@ -205,7 +206,7 @@ def test_full_mode_polish_reruns_from_the_refit_and_keeps_the_kept_runs_map(smal
     # the result is the kept run's: the method from the kept rotation gives the same map
     again = match(src, tgt, "diffumatch", MatchSettings(zero_shot=zs), source_rotation=out.rotation)
     assert np.array_equal(again.p2p, out.p2p)
-    assert first.align_polish == []  # off by default
+    assert first.align_polish == []  # 0 turns it off
 
 
 def test_fast_mode_races_distinct_candidates_and_keeps_the_winners_rotation(small_creature):

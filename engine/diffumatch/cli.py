@@ -283,7 +283,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help=f"rigid pre-alignment of the source (default {align_default})")
         sp.add_argument("--align-race-ratio", type=float, default=None, metavar="R",
                         help="full mode with --align auto: also run to the end the candidate rotation whose "
-                             "probe map is within R of the best one's distortion (default 1.5; 0 turns it off)")
+                             "probe map is within R of the best one's distortion (default %g; 0 turns it off)"
+                             % MatchSettings.align_race_ratio)
         sp.add_argument("--align-fast-race", type=int, default=None, metavar="N",
                         help="fast modes with --align auto: the best N candidate rotations race by their maps "
                              "(default %d; 1 turns it off)" % MatchSettings.align_fast_race)

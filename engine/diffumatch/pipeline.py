@@ -56,13 +56,15 @@ class MatchSettings:
     zero_shot: "ZeroShotSettings" = field(default_factory=lambda: _zero_shot_defaults())
     align: str = "none"            # "auto": estimate a rigid source rotation first (align.py)
     align_probe_steps: int = 10    # full mode: choose the rotation by short runs of this many steps (0: cheap score)
-    align_race_ratio: float = 1.5  # full mode: also run to the end the candidate whose probe came this close (0: off)
+    align_race_ratio: float = 2.0  # full mode: also run to the end the candidate whose probe came this close (0: off);
+    # 2 rather than 1.5: rotated FAUST_r, first 40, 2.57 against 3.81 (docs/BENCHMARKS.md, alignment)
     align_race_by: str = "coverage"  # how the race judges the final maps (align.race_runners_up)
     align_fast_race: int = 3       # fast modes: the best this many refined candidates race (1: off)
     align_race_k: int = 60         # fast modes: the race compares maps refined to this size
     align_polish: int = 3          # fast modes: rigid refits of the race winner through its own map (0: off)
     align_polish_min_deg: float = 3.0  # stop polishing when a refit turns the source by less
-    align_polish_full: int = 0     # full mode: the same refits through its final map, each a whole run (0: off)
+    align_polish_full: int = 2     # full mode: the same refits through its final map, each a whole run (0: off);
+    # with the race at 2, rotated: FAUST_r 1.62 (first 40), SCAPE_a 5.26 (34), TOSCA_r 2.91 (30)
     align_polish_full_min_deg: float = 10.0  # full mode's stop: turns of 3-8 degrees left its error within 0.1
     mirror_check: bool = True      # replace a clearly mirrored map by its composition with the source's symmetry
     net: FeatureNetSettings = field(default_factory=FeatureNetSettings)
