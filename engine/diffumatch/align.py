@@ -133,7 +133,8 @@ def plausible_rotations(source: PreparedShape, target: PreparedShape, ratio: flo
 
 def probe_rotation(source: PreparedShape, target: PreparedShape, prior, settings, probe_steps: int = 10,
                    progress=None, should_cancel=None, refine: bool = True, expand_above: float = 0.25,
-                   n_extra: int = 2, race_ratio: float = 2.0, n_race: int = 2) -> Alignment:
+                   n_extra: int = 2, race_ratio: float = MatchSettings.align_race_ratio,
+                   n_race: int = 2) -> Alignment:
     """Choose the source rotation by short zero-shot runs from the candidates (see module doc).
 
     Each plausible candidate's probe map (its raw map after ``probe_steps`` steps, ZoomOut

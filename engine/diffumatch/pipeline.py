@@ -64,7 +64,7 @@ class MatchSettings:
     align_polish: int = 3          # fast modes: rigid refits of the race winner through its own map (0: off)
     align_polish_min_deg: float = 3.0  # stop polishing when a refit turns the source by less
     align_polish_full: int = 2     # full mode: the same refits through its final map, each a whole run (0: off);
-    # with the race at 2, rotated: FAUST_r 1.62 (first 40), SCAPE_a 5.26 (34), TOSCA_r 2.91 (30)
+    # with the race at 2, rotated: FAUST_r 1.62 (first 40), SCAPE_a 7.28 (40), TOSCA_r 2.91 (30)
     align_polish_full_min_deg: float = 10.0  # full mode's stop: turns of 3-8 degrees left its error within 0.1
     mirror_check: bool = True      # replace a clearly mirrored map by its composition with the source's symmetry
     net: FeatureNetSettings = field(default_factory=FeatureNetSettings)
@@ -302,7 +302,7 @@ def _run_and_race(source, target, method, settings: MatchSettings, prior, rotati
     if method == "diffumatch":
         n_main = 1 + len(runners_up)
         # Whether a polish run follows is known only from the kept map, and at the full mode's
-        # 10-degree stop few pairs need one (FAUST_r: 0.12 runs per pair, SCAPE_a 0.7). So the
+        # 10-degree stop few pairs need one (FAUST_r: 0.12 runs per pair, SCAPE_a 0.57). So the
         # polish rounds share a quarter of a run's slot, each round half of what is left of it:
         # a pair that needs no polish jumps that quarter, one that does moves on slowly.
         n_slots = n_main + (POLISH_FULL_SLOTS if polish_full > 0 else 0.0)
