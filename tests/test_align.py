@@ -4,8 +4,9 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from diffumatch import prepare_shape
-from diffumatch.align import (candidate_rotations, estimate_rotation, orientation_score, plausible_rotations,
-                              polish_rotation, probe_rotation, procrustes_rotation, robust_rotation)
+from diffumatch.align import (candidate_rotations, estimate_rotation, map_rigidity, orientation_score,
+                              plausible_rotations, polish_rotation, probe_rotation, procrustes_rotation,
+                              robust_rotation)
 
 
 def _angle_deg(A, B):
@@ -225,10 +226,15 @@ def test_fast_mode_races_distinct_candidates_and_keeps_the_winners_rotation(smal
     out = match(src, tgt, "ini-zoomout-resolvent", settings, progress=lambda s, fr: stages.append((s, fr)))
     assert len(out.align_race) == 1 + len(al.runners_up)
     assert _angle_deg(out.rotation, R) < 3.0
+    # every candidate was polished before the race; the polish records are the winner's own
+    assert all(r["polish_runs"] >= 0 and r["rigidity"] >= 0.0 for r in out.align_race)
+    assert out.align_race[out.align_race_winner]["polish_runs"] == len(out.align_polish) - 1
+    assert np.array_equal(out.align_polish[out.align_polish_kept]["p2p"], out.align_race[out.align_race_winner]["p2p"])
     # the race compares maps at align_race_k; the winner's ZoomOut then goes on to k_final
     assert out.fmap.shape == (50, 50) and out.p2p.shape == (tgt.n_verts,)
     fractions = [fr for _, fr in stages]
     assert fractions == sorted(fractions) and any(s.startswith("runner-up orientation") for s, _ in stages)
+    assert max(fractions) <= 1.0
     # the kept map is the method's own map from the winning rotation, refined by the settings' ZoomOut
     again = match(src, tgt, "ini-zoomout-resolvent", settings, source_rotation=out.rotation)
     assert np.array_equal(again.p2p, out.p2p) and np.allclose(again.fmap, out.fmap)
@@ -311,6 +317,44 @@ def test_distortion_tells_an_isometry_from_a_front_back_swap(small_creature):
     scrambled = np.random.default_rng(0).permutation(len(v))
     assert distortion(swapped) > 0.07 and distortion(scrambled) > 0.2  # measured: 0.106, 0.311
     assert distortion(swapped) < distortion(scrambled)
+
+
+def test_rigidity_tells_a_rigid_map_from_a_swap_and_a_scramble(small_creature):
+    from scipy.spatial import cKDTree
+
+    v, f = small_creature
+    R = Rotation.from_euler("xyz", [50, -120, 25], degrees=True).as_matrix()
+    src, tgt = prepare_shape(v, f, k=60), prepare_shape(v @ R.T, f, k=60)
+    ident = np.arange(len(v))
+    assert map_rigidity(src, tgt, ident) < 1e-9  # a rigid motion of the whole shape moves every patch rigidly
+    w, axes = np.linalg.eigh(np.cov(src.verts.T))
+    turn = Rotation.from_rotvec(np.pi * axes[:, 0]).as_matrix()
+    swapped = cKDTree(src.verts).query(src.verts @ turn.T)[1]  # head <-> tail: patches land bent
+    near = cKDTree(src.verts).query(src.verts, 4)[1]
+    jittered = near[np.arange(len(v)), np.random.default_rng(1).integers(1, 4, len(v))]  # each to a neighbour
+    scrambled = np.random.default_rng(0).permutation(len(v))
+    values = [map_rigidity(src, tgt, m) for m in (swapped, jittered, scrambled)]
+    assert 0.2 < values[0] < values[1] < values[2] and values[2] > 2.0  # measured: 0.384, 0.828, 5.81
+    assert map_rigidity(src, src, swapped) == pytest.approx(values[0])  # the target's pose does not count
+
+
+def test_polish_can_keep_the_most_rigid_run(small_creature):
+    from diffumatch.pipeline import MatchSettings, ini_zoomout
+
+    v, f = small_creature
+    R = Rotation.from_euler("xyz", [50, -120, 25], degrees=True).as_matrix()
+    src, tgt = prepare_shape(v, f, k=60), prepare_shape(v @ R.T, f, k=60)
+
+    def run(k, Q):
+        return ini_zoomout(src, tgt, "resolvent", MatchSettings(k_final=40), source_rotation=Q)
+
+    tilt = Rotation.from_euler("y", 25, degrees=True).as_matrix() @ R
+    kept, polish = polish_rotation(run(0, tilt), tilt, run, src, tgt, rounds=4, min_deg=1.0, keep_by="rigidity")
+    # both maps are right, so both move every patch rigidly: a tie, which goes to the later fit
+    assert len(polish) == 2 and kept == 1 and polish[1]["rigidity"] == min(r["rigidity"] for r in polish)
+    assert all("coverage" in r for r in polish)  # both judges are recorded whichever keeps
+    with pytest.raises(ValueError, match="polish criterion"):
+        polish_rotation(run(0, R), R, run, src, tgt, rounds=1, min_deg=1.0, keep_by="luck")
 
 
 def test_other_candidates_are_scored_when_no_plausible_map_is_good(small_creature):

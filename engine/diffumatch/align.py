@@ -24,9 +24,10 @@ the source such that ``R @ x_source`` is expressed in the target's frame:
    fast modes race by the coverage of their real maps (:func:`race_runners_up`,
    ``MatchSettings.align_fast_race``): the cheap maps of a person's front/back swap can be
    less distorted than the right candidate's;
-4. the fast modes then refit the winner's rotation through its real map, a few times
-   (:func:`polish_rotation`, ``MatchSettings.align_polish``): cheap maps leave a large pose
-   change tilted, and a real map is right on more of the body.
+4. before that race, the fast modes refit each candidate's rotation through its real map,
+   a few times (:func:`polish_rotation`, ``MatchSettings.align_polish``): cheap maps leave
+   a large pose change tilted, a real map is right on more of the body, and a tilted right
+   candidate's rough map would lose the race to a clean front/back swap.
 
 The properness residual ``||C_raw - C_proper||^2 / ||C_raw||^2`` scored the candidates
 before; on articulated pairs it stays near 1 for every candidate and picked a wrong one
@@ -197,7 +198,8 @@ def probe_rotation(source: PreparedShape, target: PreparedShape, prior, settings
     return Alignment(refined(best), scores[best], scores, len(cands), [refined(i) for i in close], distortion)
 
 
-RACE_CRITERIA = ("orientation", "distortion", "coverage")
+RACE_CRITERIA = ("orientation", "distortion", "coverage", "rigidity")
+LOWER_IS_BETTER = ("distortion", "rigidity")  # the criteria that judge a smaller value better
 
 
 def map_coverage(source: PreparedShape, p2p: np.ndarray) -> float:
@@ -208,6 +210,57 @@ def map_coverage(source: PreparedShape, p2p: np.ndarray) -> float:
     hit = np.zeros(source.n_verts, dtype=bool)
     hit[p2p] = True
     return float(source.mass[hit].sum() / max(float(source.mass.sum()), 1e-30))
+
+
+def map_rigidity(source: PreparedShape, target: PreparedShape, p2p: np.ndarray, n_samples: int = 1000,
+                 verts_per_patch: float = 1.0 / 80.0) -> float:
+    """How far the target -> source map ``p2p`` (n_T,) is from moving each small patch rigidly.
+
+    Around each of ``n_samples`` farthest-point target samples, the patch of its nearest
+    target vertices (a ``verts_per_patch`` share of them: 62 of FAUST_r's 5,000) and their
+    images are fitted by a proper rigid motion (Kabsch, area-weighted); the patch's value is
+    the rms residual over its rms radius. The median over the samples is returned: 0 when
+    every patch moves rigidly, about 1 when the images are scrambled at the patch's scale.
+    A pose change moves small patches rigidly, so a right map between two poses scores low.
+    A person's front/back swap stays near-isometric (:class:`MapDistortion` cannot tell it),
+    but it must bend the face onto the back of the head and the toes onto the heels. As the
+    fast race's judge it beats coverage on rotated people and loses on TOSCA_r's cats, whose
+    head/tail swaps move patches as rigidly as the right maps (docs/BENCHMARKS.md,
+    "Polishing every candidate"). Compare only maps between the same two shapes.
+    """
+    k = int(np.clip(round(target.n_verts * verts_per_patch), 4, 512))
+    key = ("rigidity patches", n_samples, k)
+    if key not in target.memo:
+        from scipy.spatial import cKDTree
+
+        idx, _ = target.quadrature_samples(n_samples)
+        patches = cKDTree(target.verts).query(target.verts[idx], min(k, target.n_verts))[1]
+        x = target.verts[patches]  # (s, k, 3)
+        w = target.mass[patches] / target.mass[patches].sum(1, keepdims=True)
+        xc = x - np.einsum("sk,ski->si", w, x)[:, None]
+        target.memo[key] = (patches, w, xc, np.einsum("sk,ski,ski->s", w, xc, xc))
+    patches, w, xc, radius_sq = target.memo[key]
+    y = source.verts[p2p[patches]]
+    yc = y - np.einsum("sk,ski->si", w, y)[:, None]
+    U, _, Vt = np.linalg.svd(np.einsum("sk,ski,skj->sij", w, xc, yc))  # x @ R ~ y, R = U D Vt
+    D = np.ones((len(patches), 3))
+    D[:, 2] = np.sign(np.linalg.det(U @ Vt))
+    R = np.einsum("sij,sj,sjk->sik", U, D, Vt)
+    residual_sq = np.einsum("sk,ski->s", w, (np.einsum("ski,sij->skj", xc, R) - yc) ** 2)
+    return float(np.median(np.sqrt(residual_sq / np.maximum(radius_sq, 1e-30))))
+
+
+def map_judges(alignment: Alignment, source: PreparedShape, target: PreparedShape, p2p: np.ndarray) -> dict:
+    """Every race criterion of one target -> source map: ``distortion`` (needs
+    ``alignment.distortion``), ``orientation``, ``coverage`` and ``rigidity``."""
+    return {"distortion": alignment.distortion(p2p), "orientation": orientation_score(source, target, p2p),
+            "coverage": map_coverage(source, p2p), "rigidity": map_rigidity(source, target, p2p)}
+
+
+def best_judged(runs: list, by: str) -> int:
+    """The index of the best of ``runs`` (dicts holding the criterion ``by``); of equal ones the first."""
+    values = np.array([r[by] for r in runs])
+    return int(np.argmin(values) if by in LOWER_IS_BETTER else np.argmax(values))
 
 
 def race_runners_up(first, alignment: Alignment, run, source: PreparedShape, target: PreparedShape,
@@ -224,35 +277,32 @@ def race_runners_up(first, alignment: Alignment, run, source: PreparedShape, tar
     0.622) but picked the swap on FAUST_r 080 -> 097 (0.684 against 0.642).
     ``by="distortion"`` keeps the least distorted map, which cannot tell a person's
     front/back swap from the right map (FAUST_r 080 -> 092: 0.1433 swapped against 0.1432
-    right). Figures: docs/BENCHMARKS.md, "Racing the runner-up".
+    right). ``by="rigidity"`` keeps the map that moves small patches most rigidly
+    (:func:`map_rigidity`). Figures: docs/BENCHMARKS.md, "Racing the runner-up" and
+    "Polishing every candidate".
 
     Args:
         first: the result (with a ``p2p`` (n_T,) attribute) of the run from ``alignment.rotation``.
         run: ``run(k, rotation) -> result`` of the same kind, for runner-up k = 1, 2, ...
     Returns:
         (winner, runs): the index of the kept run, and per run (the first run's first) a dict
-        with its ``rotation`` (3, 3), ``result``, and its final map's ``distortion``,
-        ``orientation`` and ``coverage``.
+        with its ``rotation`` (3, 3), ``result``, and its final map's judges
+        (:func:`map_judges`: ``distortion``, ``orientation``, ``coverage``, ``rigidity``).
     """
     if by not in RACE_CRITERIA:
         raise ValueError(f"race criterion must be one of {', '.join(RACE_CRITERIA)}, not '{by}'")
 
     def judged(R, result):
-        return {"rotation": R, "result": result, "distortion": alignment.distortion(result.p2p),
-                "orientation": orientation_score(source, target, result.p2p),
-                "coverage": map_coverage(source, result.p2p)}
+        return {"rotation": R, "result": result, **map_judges(alignment, source, target, result.p2p)}
 
     runs = [judged(alignment.rotation, first)]
     runs += [judged(R, run(k, R)) for k, R in enumerate(alignment.runners_up, 1)]
-    if by == "distortion":
-        winner = int(np.argmin([r["distortion"] for r in runs]))
-    else:
-        winner = int(np.argmax([r[by] for r in runs]))
-    return winner, runs
+    return best_judged(runs, by), runs
 
 
 def polish_rotation(first, rotation: np.ndarray, run, source: PreparedShape, target: PreparedShape,
-                    *, rounds: int, min_deg: float, robust_iterations: int = 5) -> tuple[int, list]:
+                    *, rounds: int, min_deg: float, robust_iterations: int = 5,
+                    keep_by: str = "coverage") -> tuple[int, list]:
     """Refit the kept rotation through its own real map, up to ``rounds`` times.
 
     The candidates were refined through cheap maps, which a large pose change leaves tilted:
@@ -262,18 +312,27 @@ def polish_rotation(first, rotation: np.ndarray, run, source: PreparedShape, tar
     map from there is better again. Each round fits through the latest run's map and runs the
     method from the fit. It stops early when a fit turns the source by less than ``min_deg``
     (the map has settled). Refits through maps of non-isometric pairs can also move off, so
-    the run whose map reaches the most of the source is kept (:func:`map_coverage`, as the
-    race judges; of equal ones the later).
+    the best run by ``keep_by`` is kept: ``"coverage"``, the run whose map reaches the most of
+    the source (:func:`map_coverage`), or ``"rigidity"``, the run whose map moves small
+    patches most rigidly (:func:`map_rigidity`); of equal ones the later.
 
     Args:
         first: the result (``p2p`` (n_T,) attribute) of the run from ``rotation`` (3, 3).
         run: ``run(k, rotation) -> result`` of the same kind, for polish round k = 1, 2, ...
     Returns:
         (kept, runs): the index of the kept run, and per run (the first's first) a dict with
-        its ``rotation``, ``result``, ``coverage`` and ``turn_deg``, the angle of the fit made
-        from its map (0 for the last run when all ``rounds`` ran: no fit followed it).
+        its ``rotation``, ``result``, its map's ``coverage`` and ``rigidity``, and ``turn_deg``, the
+        angle of the fit made from its map (0 for the last run when all ``rounds`` ran: no fit
+        followed it).
     """
-    runs = [{"rotation": rotation, "result": first, "coverage": map_coverage(source, first.p2p)}]
+    if keep_by not in ("coverage", "rigidity"):
+        raise ValueError(f"polish criterion must be 'coverage' or 'rigidity', not '{keep_by}'")
+
+    def judged(R, result):
+        return {"rotation": R, "result": result, "coverage": map_coverage(source, result.p2p),
+                "rigidity": map_rigidity(source, target, result.p2p)}
+
+    runs = [judged(rotation, first)]
     for k in range(1, rounds + 1):
         last = runs[-1]
         R = robust_rotation(source.verts[last["result"].p2p], target.verts, target.mass, robust_iterations)
@@ -281,10 +340,9 @@ def polish_rotation(first, rotation: np.ndarray, run, source: PreparedShape, tar
         if last["turn_deg"] < min_deg:
             break
         result = run(k, R)
-        runs.append({"rotation": R, "result": result, "coverage": map_coverage(source, result.p2p)})
+        runs.append(judged(R, result))
     runs[-1].setdefault("turn_deg", 0.0)
-    coverage = np.array([r["coverage"] for r in runs])
-    return int(np.flatnonzero(coverage == coverage.max())[-1]), runs  # a tie goes to the later fit
+    return len(runs) - 1 - best_judged(runs[::-1], keep_by), runs  # a tie goes to the later fit
 
 
 def rotation_angle_deg(A: np.ndarray, B: np.ndarray) -> float:

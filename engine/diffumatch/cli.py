@@ -29,6 +29,8 @@ def _settings(args):
         s.align_race_ratio = args.align_race_ratio
     if getattr(args, "align_race_by", None):
         s.align_race_by = args.align_race_by
+    if getattr(args, "align_fast_race_by", None):
+        s.align_fast_race_by = args.align_fast_race_by
     if getattr(args, "align_fast_race", None) is not None:
         s.align_fast_race = args.align_fast_race
     if getattr(args, "align_polish", None) is not None:
@@ -289,8 +291,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="fast modes with --align auto: the best N candidate rotations race by their maps "
                              "(default %d; 1 turns it off)" % MatchSettings.align_fast_race)
         sp.add_argument("--align-polish", type=int, default=None, metavar="N",
-                        help="fast modes with --align auto: refit the kept rotation through its own map up to "
-                             "N times (default %d; 0 turns it off)" % MatchSettings.align_polish)
+                        help="fast modes with --align auto: refit each raced rotation through its own map up to "
+                             "N times before the race (default %d; 0 turns it off)" % MatchSettings.align_polish)
         sp.add_argument("--align-polish-full", type=int, default=None, metavar="N",
                         help="full mode with --align auto: the same refits through its final map, each a whole "
                              "run (default %d; 0 turns it off)" % MatchSettings.align_polish_full)
@@ -298,7 +300,10 @@ def build_parser() -> argparse.ArgumentParser:
                         help="full mode: stop polishing when a refit turns the source by less than DEG "
                              "(default %g)" % MatchSettings.align_polish_full_min_deg)
         sp.add_argument("--align-race-by", default=None, choices=list(RACE_CRITERIA),
-                        help="how the race judges the final maps (default %s)" % MatchSettings.align_race_by)
+                        help="full mode: how the race judges the final maps (default %s)" % MatchSettings.align_race_by)
+        sp.add_argument("--align-fast-race-by", default=None, choices=["coverage", "rigidity"],
+                        help="fast modes: how the race judges the polished maps, and the polish its runs "
+                             "(default %s)" % MatchSettings.align_fast_race_by)
         sp.add_argument("--no-mirror-check", action="store_true",
                         help="keep a mirrored (orientation-reversing) map as the method returns it")
 

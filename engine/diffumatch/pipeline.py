@@ -58,10 +58,12 @@ class MatchSettings:
     align_probe_steps: int = 10    # full mode: choose the rotation by short runs of this many steps (0: cheap score)
     align_race_ratio: float = 2.0  # full mode: also run to the end the candidate whose probe came this close (0: off);
     # 2 rather than 1.5: rotated FAUST_r, first 40, 2.57 against 3.81 (docs/BENCHMARKS.md, alignment)
-    align_race_by: str = "coverage"  # how the race judges the final maps (align.race_runners_up)
+    align_race_by: str = "coverage"  # full mode: how the race judges the final maps (align.race_runners_up)
+    align_fast_race_by: str = "coverage"  # fast modes: how the race judges the polished maps, and the polish its runs;
+    # "rigidity" helps on people and loses on TOSCA_r's cats (docs/BENCHMARKS.md, "Polishing every candidate")
     align_fast_race: int = 3       # fast modes: the best this many refined candidates race (1: off)
     align_race_k: int = 60         # fast modes: the race compares maps refined to this size
-    align_polish: int = 3          # fast modes: rigid refits of the race winner through its own map (0: off)
+    align_polish: int = 2          # fast modes: rigid refits of each race candidate through its own map (0: off)
     align_polish_min_deg: float = 3.0  # stop polishing when a refit turns the source by less
     align_polish_full: int = 2     # full mode: the same refits through its final map, each a whole run (0: off);
     # with the race at 2, rotated: FAUST_r 1.62 (first 40), SCAPE_a 7.28 (40), TOSCA_r 2.91 (30)
@@ -90,14 +92,15 @@ class Correspondence:
             descriptors after that many optimisation steps (ZeroShotSettings.snapshots + last).
         align_race: with alignment only, if runner-up orientations were raced
             (align.race_runners_up; full mode: whole runs, fast modes: maps refined to
-            ``MatchSettings.align_race_k``): per run, the first's first, a dict with its map
-            ``p2p`` (n_T,), its ``distortion``, ``orientation`` and ``coverage``;
-            align_race_winner: the index of the run kept.
+            ``MatchSettings.align_race_k``, each after its own polish): per run, the first's
+            first, a dict with its map ``p2p`` (n_T,), its ``distortion``, ``orientation``,
+            ``coverage`` and ``rigidity`` (align.map_judges), and ``polish_runs``, the runs
+            its polish added; align_race_winner: the index of the run kept.
         align_polish: with alignment and a polish (fast modes: ``MatchSettings.align_polish``, full
-            mode: ``align_polish_full``): per polish run (the race winner's first; see
-            align.polish_rotation) its map ``p2p`` (n_T,; fast modes: refined to the race's size),
-            the map's ``coverage`` and ``turn_deg``, the turn of the refit made from it;
-            align_polish_kept: the index of the run kept.
+            mode: ``align_polish_full``): per polish run of the kept orientation (its first run's
+            first; see align.polish_rotation) its map ``p2p`` (n_T,; fast modes: refined to the
+            race's size), the map's ``coverage``, ``rigidity`` and ``turn_deg``, the turn of the
+            refit made from it; align_polish_kept: the index of the run kept.
     """
 
     p2p: np.ndarray
@@ -287,14 +290,17 @@ def _run_and_race(source, target, method, settings: MatchSettings, prior, rotati
     runners_up = alignment.runners_up if alignment is not None else []
     base = 0.1 if alignment is not None else 0.0  # the alignment had the bar up to 0.1
 
-    def run_progress(k, n_slots, share=1.0, start=None, width=1.0):
-        """The runs share the rest of the bar: run k fills slots [start, start + width) of n_slots."""
+    def run_progress(k, n_slots, share=1.0, start=None, width=1.0, polishing=None):
+        """The runs share the rest of the bar: run k fills slots [start, start + width) of n_slots.
+        Runs 1..len(runners_up) are runner-ups' and the later ones polish runs, unless
+        ``polishing`` says whether this one is."""
         start = k if start is None else start
+        polishing = k > len(runners_up) if polishing is None else polishing
 
         def report(stage, frac):
             if progress:
                 fraction = base + (1.0 - base) * share * (start + width * frac) / n_slots
-                what = "" if k == 0 else "runner-up orientation: " if k <= len(runners_up) else "polishing the rotation: "
+                what = "polishing the rotation: " if polishing else "runner-up orientation: " if k > 0 else ""
                 progress(what + stage, fraction)
         return report
 
@@ -316,9 +322,11 @@ def _run_and_race(source, target, method, settings: MatchSettings, prior, rotati
                                       width=POLISH_FULL_SLOTS * 0.5 ** (j + 1))
             return zero_shot(source, target, settings, prior, report, should_cancel, R)
     elif runners_up or (alignment is not None and settings.align_polish > 0):
-        slots = 1 + len(runners_up) + settings.align_polish
+        per_candidate = 1 + settings.align_polish  # each candidate's run, then its polish runs
+        slots = (1 + len(runners_up)) * per_candidate
         return _race_fast(source, target, method[len("ini-zoomout-"):], settings, prior, alignment,
-                          lambda k: run_progress(k, slots, share=0.3), progress, base, should_cancel)
+                          lambda k: run_progress(k, slots, share=0.3, polishing=k % per_candidate > 0),
+                          progress, base, should_cancel)
     else:
         def run(k, R):
             return ini_zoomout(source, target, method[len("ini-zoomout-"):], settings, run_progress(k, 1),
@@ -337,19 +345,21 @@ def _run_and_race(source, target, method, settings: MatchSettings, prior, rotati
         _record_race(out, race, winner)
     if polish_full > 0:
         _polish(out, lambda k, R: run(len(runners_up) + k, R), source, target, polish_full,
-                settings.align_polish_full_min_deg)
+                settings.align_polish_full_min_deg, keep_by="coverage")
     return out
 
 
-def _polish(out: Correspondence, run, source, target, rounds: int, min_deg: float) -> None:
+def _polish(out: Correspondence, run, source, target, rounds: int, min_deg: float, keep_by: str) -> None:
     """Refit ``out.rotation`` through its own map and re-run (:func:`~diffumatch.align.polish_rotation`);
     the kept run's map and rotation replace ``out``'s, which keeps its other records."""
     from .align import polish_rotation
 
     t0 = time.perf_counter()
-    kept, polish = polish_rotation(out, out.rotation, run, source, target, rounds=rounds, min_deg=min_deg)
+    kept, polish = polish_rotation(out, out.rotation, run, source, target, rounds=rounds, min_deg=min_deg,
+                                   keep_by=keep_by)
     # recorded before out (the first run's result) takes the kept run's map
-    out.align_polish = [{"coverage": r["coverage"], "turn_deg": r["turn_deg"], "p2p": r["result"].p2p} for r in polish]
+    out.align_polish = [{"coverage": r["coverage"], "rigidity": r["rigidity"], "turn_deg": r["turn_deg"],
+                         "p2p": r["result"].p2p} for r in polish]
     out.align_polish_kept = kept
     best = polish[kept]["result"]
     out.p2p, out.fmap, out.fmap_init, out.rotation = best.p2p, best.fmap, best.fmap_init, polish[kept]["rotation"]
@@ -357,8 +367,9 @@ def _polish(out: Correspondence, run, source, target, rounds: int, min_deg: floa
 
 
 def _record_race(out: Correspondence, race: list, winner: int) -> None:
-    out.align_race = [{"distortion": r["distortion"], "orientation": r["orientation"],
-                       "coverage": r["coverage"], "p2p": r["result"].p2p} for r in race]
+    out.align_race = [{"distortion": r["distortion"], "orientation": r["orientation"], "coverage": r["coverage"],
+                       "rigidity": r["rigidity"], "polish_runs": max(len(r["result"].align_polish) - 1, 0),
+                       "p2p": r["result"].p2p} for r in race]
     out.align_race_winner = winner
 
 
@@ -367,12 +378,15 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
     """The fast mode from the best of ``alignment.rotation`` and its runners-up.
 
     Each candidate's fast-mode map is refined by the settings' ZoomOut only to
-    ``settings.align_race_k``, and those maps race (:func:`~diffumatch.align.race_runners_up`);
-    the target's descriptors are computed once. The winner's ZoomOut then goes on to
-    ``k_final``. ZoomOut's schedule does not depend on where it ends, so the result is the
-    method's map from the winning rotation, as :func:`ini_zoomout` from that rotation gives it.
-    Before that, with ``settings.align_polish`` > 0, the winner's rotation is refitted
-    through its own map (:func:`~diffumatch.align.polish_rotation`, maps of the race's size).
+    ``settings.align_race_k``; the target's descriptors are computed once. With
+    ``settings.align_polish`` > 0 each candidate's rotation is first refitted through its own
+    map (:func:`~diffumatch.align.polish_rotation`, maps of the race's size): a right
+    candidate left tilted by the cheap maps gives a rough map that a clean front/back swap
+    beats, and its polished map does not. Then the maps race
+    (:func:`~diffumatch.align.race_runners_up`, judged by ``settings.align_fast_race_by``),
+    and the winner's ZoomOut goes on to ``k_final``. ZoomOut's schedule does not depend on
+    where it ends, so the result is the method's map from the winning rotation, as
+    :func:`ini_zoomout` from that rotation gives it.
     """
     from .align import race_runners_up
 
@@ -381,24 +395,31 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
     A_t = target_descriptor_coefficients(target, s)
     t_target = time.perf_counter() - t0
     race_settings = replace(s, k_final=min(s.k_final, s.align_race_k))
+    per_candidate = 1 + s.align_polish  # progress slots: a candidate's run, then its polish runs
 
-    def run(k, R):
-        return ini_zoomout(source, target, kind, race_settings, race_progress(k), should_cancel, prior, R, A_t)
+    def run(slot, R):
+        return ini_zoomout(source, target, kind, race_settings, race_progress(slot), should_cancel, prior, R, A_t)
+
+    def polished_run(k, R):
+        """Candidate k's map from R, polished: the kept run's map, with its ``rotation``."""
+        out = run(k * per_candidate, R)
+        out.rotation = R
+        if s.align_polish > 0:
+            _polish(out, lambda j, Q: run(k * per_candidate + j, Q), source, target, s.align_polish,
+                    s.align_polish_min_deg, keep_by=s.align_fast_race_by)
+        return out
 
     t0 = time.perf_counter()
-    out = run(0, alignment.rotation)
-    out.rotation = alignment.rotation
+    out = polished_run(0, alignment.rotation)
     if alignment.runners_up:
-        winner, race = race_runners_up(out, alignment, run, source, target, by=s.align_race_by)
+        winner, race = race_runners_up(out, alignment, polished_run, source, target, by=s.align_fast_race_by)
+        for r in race:  # each run's polished rotation, not the one it started from
+            r["rotation"] = r["result"].rotation
         out = race[winner]["result"]
-        # the race's own cost is the losers' runs and the judging; the winner's run is the start of its map
+        # the race's own cost is the losers' runs and polish and the judging; the winner's are its map's
         out.timings = {**out.timings, "align_race": time.perf_counter() - t0 - sum(out.timings.values())}
-        out.rotation = race[winner]["rotation"]
         _record_race(out, race, winner)
     out.timings["descriptors"] += t_target
-    if s.align_polish > 0:
-        n_race = len(alignment.runners_up)
-        _polish(out, lambda k, R: run(n_race + k, R), source, target, s.align_polish, s.align_polish_min_deg)
     if race_settings.k_final < s.k_final:
         t0 = time.perf_counter()
 

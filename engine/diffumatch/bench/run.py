@@ -206,11 +206,14 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
                    **({"align_race": [{"distortion": round(r["distortion"], 4),
                                        "orientation": round(r["orientation"], 4),
                                        "coverage": round(r["coverage"], 4),
+                                       "rigidity": round(r["rigidity"], 4),
+                                       "polish_runs": r["polish_runs"],
                                        "error_x100": error_x100(r["p2p"])}
                                       for r in corr.align_race],
                        "align_race_winner": corr.align_race_winner} if corr.align_race else {}),
                    # per polish run, its map's error (fast modes: at the race's size, before the final ZoomOut)
-                   **({"align_polish": [{"coverage": round(r["coverage"], 4), "turn_deg": round(r["turn_deg"], 2),
+                   **({"align_polish": [{"coverage": round(r["coverage"], 4), "rigidity": round(r["rigidity"], 4),
+                                         "turn_deg": round(r["turn_deg"], 2),
                                          "error_x100": error_x100(r["p2p"])}
                                         for r in corr.align_polish],
                        "align_polish_kept": corr.align_polish_kept} if corr.align_polish else {}),
@@ -255,6 +258,10 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
     polished = [r for r in records if "align_polish" in r]
     if polished:  # with alignment: polish runs per pair, and pairs whose kept rotation it changed
         summary["align_polish_runs_per_pair"] = float(np.mean([len(r["align_polish"]) - 1 for r in polished]))
+        if races and "polish_runs" in races[0]["align_race"][0]:  # fast modes polish every race candidate
+            summary["align_runs_per_pair"] = float(np.mean(
+                [sum(1 + x["polish_runs"] for x in r["align_race"]) if "align_race" in r else len(r["align_polish"])
+                 for r in polished]))
         summary["align_polish_changed_pairs"] = int(sum(r["align_polish_kept"] != 0 for r in polished))
         if MODE_ALIASES.get(method, method) == "diffumatch":  # its first polish run is the unpolished final map
             summary["mean_error_before_polish_x100"] = float(np.mean(
