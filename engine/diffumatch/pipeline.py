@@ -325,7 +325,7 @@ def _run_and_race(source, target, method, settings: MatchSettings, prior, rotati
         per_candidate = 1 + settings.align_polish  # each candidate's run, then its polish runs
         slots = (1 + len(runners_up)) * per_candidate
         return _race_fast(source, target, method[len("ini-zoomout-"):], settings, prior, alignment,
-                          lambda k: run_progress(k, slots, share=0.3, polishing=k % per_candidate > 0),
+                          lambda k, j: run_progress(k * per_candidate + j, slots, share=0.3, polishing=j > 0),
                           progress, base, should_cancel)
     else:
         def run(k, R):
@@ -375,7 +375,8 @@ def _record_race(out: Correspondence, race: list, winner: int) -> None:
 
 def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignment, race_progress, progress,
                base: float, should_cancel) -> Correspondence:
-    """The fast mode from the best of ``alignment.rotation`` and its runners-up.
+    """The fast mode from the best of ``alignment.rotation`` and its runners-up
+    (``race_progress(k, j)``: the progress callback of candidate k's run j).
 
     Each candidate's fast-mode map is refined by the settings' ZoomOut only to
     ``settings.align_race_k``; the target's descriptors are computed once. With
@@ -395,17 +396,17 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
     A_t = target_descriptor_coefficients(target, s)
     t_target = time.perf_counter() - t0
     race_settings = replace(s, k_final=min(s.k_final, s.align_race_k))
-    per_candidate = 1 + s.align_polish  # progress slots: a candidate's run, then its polish runs
 
-    def run(slot, R):
-        return ini_zoomout(source, target, kind, race_settings, race_progress(slot), should_cancel, prior, R, A_t)
+    def run(k, j, R):
+        """Candidate k's run j (0: its first, then its polish rounds) from R."""
+        return ini_zoomout(source, target, kind, race_settings, race_progress(k, j), should_cancel, prior, R, A_t)
 
     def polished_run(k, R):
         """Candidate k's map from R, polished: the kept run's map, with its ``rotation``."""
-        out = run(k * per_candidate, R)
+        out = run(k, 0, R)
         out.rotation = R
         if s.align_polish > 0:
-            _polish(out, lambda j, Q: run(k * per_candidate + j, Q), source, target, s.align_polish,
+            _polish(out, lambda j, Q: run(k, j, Q), source, target, s.align_polish,
                     s.align_polish_min_deg, keep_by=s.align_fast_race_by)
         return out
 

@@ -258,12 +258,13 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
     polished = [r for r in records if "align_polish" in r]
     if polished:  # with alignment: polish runs per pair, and pairs whose kept rotation it changed
         summary["align_polish_runs_per_pair"] = float(np.mean([len(r["align_polish"]) - 1 for r in polished]))
-        if races and "polish_runs" in races[0]["align_race"][0]:  # fast modes polish every race candidate
+        fast = MODE_ALIASES.get(method, method) != "diffumatch"
+        if fast and all("polish_runs" in x for r in races for x in r["align_race"]):  # each candidate polished
             summary["align_runs_per_pair"] = float(np.mean(
                 [sum(1 + x["polish_runs"] for x in r["align_race"]) if "align_race" in r else len(r["align_polish"])
                  for r in polished]))
         summary["align_polish_changed_pairs"] = int(sum(r["align_polish_kept"] != 0 for r in polished))
-        if MODE_ALIASES.get(method, method) == "diffumatch":  # its first polish run is the unpolished final map
+        if not fast:  # the full mode's first polish run is its unpolished final map
             summary["mean_error_before_polish_x100"] = float(np.mean(
                 [r["align_polish"][0]["error_x100"] if "align_polish" in r else r["error_x100"] for r in records]))
     if snap_keys:
