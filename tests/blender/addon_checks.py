@@ -9,8 +9,10 @@ engine's quick "spatial-nearest" method unless they test the real pipeline.
 """
 import json
 import os
+import shutil
 import signal
 import sys
+import tempfile
 import threading
 import time
 import traceback
@@ -23,6 +25,9 @@ import _common as c  # noqa: E402
 
 ZIP, ENGINE_PY, OUT = c.script_args()[:3]
 os.environ["DIFFUMATCH_KEEP_JOB"] = "1"  # the checks compare Blender's layers with the engine's files
+# The kept job folders go under one root of this run's own, removed at the end.
+JOB_ROOT = tempfile.mkdtemp(prefix="diffumatch-checks-")
+tempfile.tempdir = JOB_ROOT
 RESULTS = {}
 QUICK = "spatial-nearest"
 
@@ -427,3 +432,5 @@ def unknown_mode_is_reported():
 print(json.dumps({k: v["ok"] for k, v in RESULTS.items()}))
 with open(OUT, "w") as fh:
     json.dump(RESULTS, fh, indent=1)
+tempfile.tempdir = None
+shutil.rmtree(JOB_ROOT, ignore_errors=True)
