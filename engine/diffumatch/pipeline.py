@@ -63,7 +63,8 @@ class MatchSettings:
     # "rigidity" helps on people and loses on TOSCA_r's cats (docs/BENCHMARKS.md, "Polishing every candidate")
     align_fast_race: int = 3       # fast modes: the best this many refined candidates race (1: off)
     align_race_k: int = 60         # fast modes: the race compares maps refined to this size
-    align_polish: int = 3          # fast modes: rigid refits of each race candidate through its own map (0: off)
+    align_polish: int = 3          # fast modes: rigid refits of each race candidate through its own map (0: off);
+    # 3 rather than 2, rotated, learned mask: FAUST_r 4.53 against 4.77 (190), TOSCA_r 5.72 against 6.00 (40)
     align_polish_min_deg: float = 3.0  # stop polishing when a refit turns the source by less
     align_polish_full: int = 2     # full mode: the same refits through its final map, each a whole run (0: off);
     # with the race at 2, rotated: FAUST_r 1.62 (first 40), SCAPE_a 7.28 (40), TOSCA_r 2.91 (30)
