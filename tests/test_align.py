@@ -244,6 +244,27 @@ def test_fast_mode_races_distinct_candidates_and_keeps_the_winners_rotation(smal
     assert np.array_equal(solo.p2p, out.p2p)
 
 
+def test_a_race_under_another_mask_gives_the_methods_own_map_from_its_winner(small_creature):
+    from diffumatch.pipeline import MatchSettings, match
+
+    v, f = _elongated(small_creature)
+    R = Rotation.from_euler("xyz", [50, -120, 25], degrees=True).as_matrix()
+    src, tgt = prepare_shape(v, f, k=60), prepare_shape(v @ R.T, f, k=60)
+    settings = MatchSettings(align="auto", k_final=50, align_race_k=40, align_race_mask="laplacian")
+    out = match(src, tgt, "ini-zoomout-resolvent", settings)
+    assert out.method == "ini-zoomout-resolvent" and _angle_deg(out.rotation, R) < 3.0
+    # the race's maps are the race mask's: the same race as the Laplacian-masked method runs
+    lap = match(src, tgt, "ini-zoomout-laplacian", MatchSettings(align="auto", k_final=50, align_race_k=40))
+    assert np.allclose(lap.rotation, out.rotation)
+    assert all(np.array_equal(a["p2p"], b["p2p"]) for a, b in zip(out.align_race, lap.align_race))
+    # the kept map is the method's own from the winning rotation, whole
+    again = match(src, tgt, "ini-zoomout-resolvent", MatchSettings(k_final=50), source_rotation=out.rotation)
+    assert np.array_equal(again.p2p, out.p2p) and np.allclose(again.fmap, out.fmap)
+    assert out.fmap.shape == (50, 50) and out.timings["align_race"] > 0.0
+    with pytest.raises(ValueError, match="race mask"):
+        match(src, tgt, "ini-zoomout-resolvent", MatchSettings(align="auto", align_race_mask="gaussian"))
+
+
 def test_sampled_cheap_maps_score_the_distortion_samples_and_find_the_rotation(small_creature):
     from diffumatch.align import MapDistortion, _CheapScorer
     from diffumatch.pipeline import MatchSettings

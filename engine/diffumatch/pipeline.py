@@ -63,6 +63,8 @@ class MatchSettings:
     # "rigidity" helps on people and loses on TOSCA_r's cats (docs/BENCHMARKS.md, "Polishing every candidate")
     align_fast_race: int = 3       # fast modes: the best this many refined candidates race (1: off)
     align_race_k: int = 60         # fast modes: the race compares maps refined to this size
+    align_race_mask: str = ""      # fast modes: the mask of the race's and polish's maps ("": the method's own);
+    # the winning rotation then gets the method's own map (_race_fast)
     align_polish: int = 3          # fast modes: rigid refits of each race candidate through its own map (0: off);
     # 3 rather than 2, rotated, learned mask: FAUST_r 4.53 against 4.77 (190), TOSCA_r 5.72 against 6.00 (40)
     align_polish_min_deg: float = 3.0  # stop polishing when a refit turns the source by less
@@ -388,11 +390,16 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
     (:func:`~diffumatch.align.race_runners_up`, judged by ``settings.align_fast_race_by``),
     and the winner's ZoomOut goes on to ``k_final``. ZoomOut's schedule does not depend on
     where it ends, so the result is the method's map from the winning rotation, as
-    :func:`ini_zoomout` from that rotation gives it.
+    :func:`ini_zoomout` from that rotation gives it. With ``settings.align_race_mask`` set to
+    another mask than the method's, the race's and polish's maps use that mask and the
+    winning rotation gets the method's own map, from scratch.
     """
     from .align import race_runners_up
 
     s = settings
+    race_kind = s.align_race_mask or kind
+    if race_kind not in ("laplacian", "resolvent", "diffmask"):
+        raise ValueError(f"race mask must be 'laplacian', 'resolvent' or 'diffmask', not '{race_kind}'")
     t0 = time.perf_counter()
     A_t = target_descriptor_coefficients(target, s)
     t_target = time.perf_counter() - t0
@@ -400,7 +407,8 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
 
     def run(k, j, R):
         """Candidate k's run j (0: its first, then its polish rounds) from R."""
-        return ini_zoomout(source, target, kind, race_settings, race_progress(k, j), should_cancel, prior, R, A_t)
+        return ini_zoomout(source, target, race_kind, race_settings, race_progress(k, j), should_cancel, prior, R,
+                           A_t)
 
     def polished_run(k, R):
         """Candidate k's map from R, polished: the kept run's map, with its ``rotation``."""
@@ -421,8 +429,20 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
         # the race's own cost is the losers' runs and polish and the judging; the winner's are its map's
         out.timings = {**out.timings, "align_race": time.perf_counter() - t0 - sum(out.timings.values())}
         _record_race(out, race, winner)
+    if race_kind != kind:
+        # the race only chose the rotation: the method's own map from there, whole; the
+        # winner's race map becomes part of the race's cost
+        def final_progress(stage, frac):
+            if progress:
+                progress(stage, base + (1.0 - base) * (0.3 + 0.7 * frac))
+
+        final = ini_zoomout(source, target, kind, s, final_progress, should_cancel, prior, out.rotation, A_t)
+        out.p2p, out.fmap, out.fmap_init, out.method = final.p2p, final.fmap, final.fmap_init, final.method
+        out.timings["align_race"] = out.timings.get("align_race", 0.0) + sum(
+            out.timings[key] for key in ("descriptors", "solve", "zoomout"))
+        out.timings.update({key: final.timings[key] for key in ("descriptors", "solve", "zoomout")})
     out.timings["descriptors"] += t_target
-    if race_settings.k_final < s.k_final:
+    if race_kind == kind and race_settings.k_final < s.k_final:
         t0 = time.perf_counter()
 
         def zo_progress(i, n):
