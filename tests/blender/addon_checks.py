@@ -7,6 +7,7 @@ through Blender's extensions API, then runs every case and writes
 {case: {"ok": bool, "detail": str}} to OUT.json. Cases use small primitives and the
 engine's quick "spatial-nearest" method unless they test the real pipeline.
 """
+import atexit
 import json
 import os
 import shutil
@@ -25,9 +26,11 @@ import _common as c  # noqa: E402
 
 ZIP, ENGINE_PY, OUT = c.script_args()[:3]
 os.environ["DIFFUMATCH_KEEP_JOB"] = "1"  # the checks compare Blender's layers with the engine's files
-# The kept job folders go under one root of this run's own, removed at the end.
+# The kept job folders go under one root of this run's own, removed at the end, and at exit
+# too, should the script stop outside a case (a failed install).
 JOB_ROOT = tempfile.mkdtemp(prefix="diffumatch-checks-")
 tempfile.tempdir = JOB_ROOT
+atexit.register(shutil.rmtree, JOB_ROOT, True)
 RESULTS = {}
 QUICK = "spatial-nearest"
 
