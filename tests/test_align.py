@@ -244,6 +244,34 @@ def test_fast_mode_races_distinct_candidates_and_keeps_the_winners_rotation(smal
     assert np.array_equal(solo.p2p, out.p2p)
 
 
+def test_the_race_can_judge_the_mean_over_several_networks(small_creature):
+    from diffumatch.align import map_coverage
+    from diffumatch.pipeline import MatchSettings, ini_zoomout, match, target_descriptor_coefficients
+
+    v, f = _elongated(small_creature)
+    R = Rotation.from_euler("xyz", [50, -120, 25], degrees=True).as_matrix()
+    src, tgt = prepare_shape(v, f, k=60), prepare_shape(v @ R.T, f, k=60)
+    base = dict(align="auto", k_final=50, align_race_k=40)
+    one = match(src, tgt, "ini-zoomout-resolvent", MatchSettings(**base))
+    stages = []
+    two = match(src, tgt, "ini-zoomout-resolvent", MatchSettings(**base, align_race_draws=2),
+                progress=lambda s, fr: stages.append(fr))
+    assert len(two.align_race) == len(one.align_race) >= 2
+    assert all(r["draws"] == [] for r in one.align_race)
+    for a, b in zip(one.align_race, two.align_race):  # the same candidates, each with one more draw
+        assert np.array_equal(a["p2p"], b["p2p"]) and len(b["draws"]) == 1
+    # a draw is the map of the next seed's network from the candidate's polished rotation
+    # (the first candidate's: the same rotation as without a race)
+    s1 = MatchSettings(k_final=40, seed=1)
+    first = match(src, tgt, "ini-zoomout-resolvent", MatchSettings(**base, align_fast_race=1))
+    m = ini_zoomout(src, tgt, "resolvent", s1, source_rotation=first.rotation,
+                    target_coefficients=target_descriptor_coefficients(tgt, s1))
+    assert np.isclose(two.align_race[0]["draws"][0], map_coverage(src, m.p2p))
+    means = [np.mean([r["coverage"]] + r["draws"]) for r in two.align_race]
+    assert two.align_race_winner == int(np.argmax(means)) and _angle_deg(two.rotation, R) < 3.0
+    assert stages == sorted(stages) and max(stages) <= 1.0
+
+
 def test_a_race_under_another_mask_gives_the_methods_own_map_from_its_winner(small_creature):
     from diffumatch.pipeline import MatchSettings, match
 

@@ -33,6 +33,8 @@ def _settings(args):
         s.align_fast_race_by = args.align_fast_race_by
     if getattr(args, "align_fast_race", None) is not None:
         s.align_fast_race = args.align_fast_race
+    if getattr(args, "align_race_draws", None) is not None:
+        s.align_race_draws = args.align_race_draws
     if getattr(args, "align_race_mask", None) is not None:
         s.align_race_mask = args.align_race_mask
     if getattr(args, "align_polish", None) is not None:
@@ -292,6 +294,9 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--align-fast-race", type=int, default=None, metavar="N",
                         help="fast modes with --align auto: the best N candidate rotations race by their maps "
                              "(default %d; 1 turns it off)" % MatchSettings.align_fast_race)
+        sp.add_argument("--align-race-draws", type=int, default=None, metavar="N",
+                        help="fast modes with --align auto: judge each raced rotation by the mean over its map and "
+                             "those of N - 1 other random networks (default %d)" % MatchSettings.align_race_draws)
         sp.add_argument("--align-race-mask", default=None, choices=["", "laplacian", "resolvent", "diffmask"],
                         help="fast modes with --align auto: the mask of the raced and polished maps; the winning "
                              "rotation then gets the method's own map (default: the method's own mask)")

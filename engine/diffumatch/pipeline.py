@@ -63,6 +63,8 @@ class MatchSettings:
     # "rigidity" helps on people and loses on TOSCA_r's cats (docs/BENCHMARKS.md, "Polishing every candidate")
     align_fast_race: int = 3       # fast modes: the best this many refined candidates race (1: off)
     align_race_k: int = 60         # fast modes: the race compares maps refined to this size
+    align_race_draws: int = 1      # fast modes: judge each raced candidate by the mean over its polished map and
+    # the maps of networks of this many - 1 further seeds from its polished rotation (_race_fast)
     align_race_mask: str = ""      # fast modes: the mask of the race's and polish's maps ("": the method's own);
     # the winning rotation then gets the method's own map (_race_fast)
     align_polish: int = 3          # fast modes: rigid refits of each race candidate through its own map (0: off);
@@ -97,8 +99,10 @@ class Correspondence:
             (align.race_runners_up; full mode: whole runs, fast modes: maps refined to
             ``MatchSettings.align_race_k``, each after its own polish): per run, the first's
             first, a dict with its map ``p2p`` (n_T,), its ``distortion``, ``orientation``,
-            ``coverage`` and ``rigidity`` (align.map_judges), and ``polish_runs``, the runs
-            its polish added; align_race_winner: the index of the run kept.
+            ``coverage`` and ``rigidity`` (align.map_judges), ``polish_runs``, the runs
+            its polish added, and ``draws`` (fast modes), the race judge's values of the maps
+            of its other networks (``MatchSettings.align_race_draws``); align_race_winner:
+            the index of the run kept.
         align_polish: with alignment and a polish (fast modes: ``MatchSettings.align_polish``, full
             mode: ``align_polish_full``): per polish run of the kept orientation (its first run's
             first; see align.polish_rotation) its map ``p2p`` (n_T,; fast modes: refined to the
@@ -325,10 +329,12 @@ def _run_and_race(source, target, method, settings: MatchSettings, prior, rotati
                                       width=POLISH_FULL_SLOTS * 0.5 ** (j + 1))
             return zero_shot(source, target, settings, prior, report, should_cancel, R)
     elif runners_up or (alignment is not None and settings.align_polish > 0):
-        per_candidate = 1 + settings.align_polish  # each candidate's run, then its polish runs
+        # each candidate's run, then its polish runs and its other networks' draws
+        per_candidate = 1 + settings.align_polish + (settings.align_race_draws - 1 if runners_up else 0)
         slots = (1 + len(runners_up)) * per_candidate
         return _race_fast(source, target, method[len("ini-zoomout-"):], settings, prior, alignment,
-                          lambda k, j: run_progress(k * per_candidate + j, slots, share=0.3, polishing=j > 0),
+                          lambda k, j: run_progress(k * per_candidate + j, slots, share=0.3,
+                                                    polishing=0 < j <= settings.align_polish),
                           progress, base, should_cancel)
     else:
         def run(k, R):
@@ -372,7 +378,7 @@ def _polish(out: Correspondence, run, source, target, rounds: int, min_deg: floa
 def _record_race(out: Correspondence, race: list, winner: int) -> None:
     out.align_race = [{"distortion": r["distortion"], "orientation": r["orientation"], "coverage": r["coverage"],
                        "rigidity": r["rigidity"], "polish_runs": max(len(r["result"].align_polish) - 1, 0),
-                       "p2p": r["result"].p2p} for r in race]
+                       "draws": r.get("draws", []), "p2p": r["result"].p2p} for r in race]
     out.align_race_winner = winner
 
 
@@ -390,11 +396,15 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
     (:func:`~diffumatch.align.race_runners_up`, judged by ``settings.align_fast_race_by``),
     and the winner's ZoomOut goes on to ``k_final``. ZoomOut's schedule does not depend on
     where it ends, so the result is the method's map from the winning rotation, as
-    :func:`ini_zoomout` from that rotation gives it. With ``settings.align_race_mask`` set to
+    :func:`ini_zoomout` from that rotation gives it. With ``settings.align_race_draws`` = n > 1,
+    each polished candidate also gets maps from the random networks of the next n - 1 seeds
+    at its polished rotation, and the race judges the mean over its n maps: one network's map
+    of a candidate is one draw, and a right candidate's draw can be rougher than a person's
+    front/back swap. With ``settings.align_race_mask`` set to
     another mask than the method's, the race's and polish's maps use that mask and the
     winning rotation gets the method's own map, from scratch.
     """
-    from .align import race_runners_up
+    from .align import best_judged, race_runners_up
 
     s = settings
     race_kind = s.align_race_mask or kind
@@ -410,6 +420,14 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
         return ini_zoomout(source, target, race_kind, race_settings, race_progress(k, j), should_cancel, prior, R,
                            A_t)
 
+    n_draws = s.align_race_draws if alignment.runners_up else 1
+    draw_targets, draws = {}, {}  # seed offset -> the target's coefficients; candidate -> its draws' judge values
+
+    def judge(p2p):
+        from .align import map_coverage, map_rigidity
+
+        return map_coverage(source, p2p) if s.align_fast_race_by == "coverage" else map_rigidity(source, target, p2p)
+
     def polished_run(k, R):
         """Candidate k's map from R, polished: the kept run's map, with its ``rotation``."""
         out = run(k, 0, R)
@@ -417,14 +435,26 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
         if s.align_polish > 0:
             _polish(out, lambda j, Q: run(k, j, Q), source, target, s.align_polish,
                     s.align_polish_min_deg, keep_by=s.align_fast_race_by)
+        draws[k] = []
+        for d in range(1, n_draws):  # other random networks: one network's map of a candidate is one draw
+            ds = replace(race_settings, seed=s.seed + d)
+            if d not in draw_targets:
+                draw_targets[d] = target_descriptor_coefficients(target, ds)
+            m = ini_zoomout(source, target, race_kind, ds, race_progress(k, s.align_polish + d), should_cancel,
+                            prior, out.rotation, draw_targets[d])
+            draws[k].append(judge(m.p2p))
         return out
 
     t0 = time.perf_counter()
     out = polished_run(0, alignment.rotation)
     if alignment.runners_up:
         winner, race = race_runners_up(out, alignment, polished_run, source, target, by=s.align_fast_race_by)
-        for r in race:  # each run's polished rotation, not the one it started from
+        for k, r in enumerate(race):  # each run's polished rotation, not the one it started from
             r["rotation"] = r["result"].rotation
+            r["draws"] = draws[k]
+        if n_draws > 1:  # judged by the mean over each candidate's draws
+            by = s.align_fast_race_by
+            winner = best_judged([{by: float(np.mean([r[by]] + r["draws"]))} for r in race], by)
         out = race[winner]["result"]
         # the race's own cost is the losers' runs and polish and the judging; the winner's are its map's
         out.timings = {**out.timings, "align_race": time.perf_counter() - t0 - sum(out.timings.values())}

@@ -208,6 +208,7 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
                                        "coverage": round(r["coverage"], 4),
                                        "rigidity": round(r["rigidity"], 4),
                                        "polish_runs": r["polish_runs"],
+                                       **({"draws": [round(v, 4) for v in r["draws"]]} if r.get("draws") else {}),
                                        "error_x100": error_x100(r["p2p"])}
                                       for r in corr.align_race],
                        "align_race_winner": corr.align_race_winner} if corr.align_race else {}),
@@ -261,7 +262,8 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
         fast = MODE_ALIASES.get(method, method) != "diffumatch"
         if fast and all("polish_runs" in x for r in races for x in r["align_race"]):  # each candidate polished
             summary["align_runs_per_pair"] = float(np.mean(
-                [sum(1 + x["polish_runs"] for x in r["align_race"]) if "align_race" in r else len(r["align_polish"])
+                [sum(1 + x["polish_runs"] + len(x.get("draws", [])) for x in r["align_race"]) if "align_race" in r
+                 else len(r["align_polish"])
                  for r in polished]))
         summary["align_polish_changed_pairs"] = int(sum(r["align_polish_kept"] != 0 for r in polished))
         if not fast:  # the full mode's first polish run is its unpolished final map
