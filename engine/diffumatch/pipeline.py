@@ -404,7 +404,7 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
     another mask than the method's, the race's and polish's maps use that mask and the
     winning rotation gets the method's own map, from scratch.
     """
-    from .align import best_judged, race_runners_up
+    from .align import best_judged, map_coverage, map_rigidity, race_runners_up
 
     s = settings
     race_kind = s.align_race_mask or kind
@@ -424,8 +424,6 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
     draw_targets, draws = {}, {}  # seed offset -> the target's coefficients; candidate -> its draws' judge values
 
     def judge(p2p):
-        from .align import map_coverage, map_rigidity
-
         return map_coverage(source, p2p) if s.align_fast_race_by == "coverage" else map_rigidity(source, target, p2p)
 
     def polished_run(k, R):
