@@ -273,6 +273,8 @@ def test_the_race_can_judge_the_mean_over_several_networks(small_creature):
 
 
 def test_a_race_under_another_mask_gives_the_methods_own_map_from_its_winner(small_creature):
+    from dataclasses import replace
+
     from diffumatch.pipeline import MatchSettings, match
 
     v, f = _elongated(small_creature)
@@ -291,6 +293,9 @@ def test_a_race_under_another_mask_gives_the_methods_own_map_from_its_winner(sma
     assert out.fmap.shape == (50, 50) and out.timings["align_race"] > 0.0
     with pytest.raises(ValueError, match="race mask"):
         match(src, tgt, "ini-zoomout-resolvent", MatchSettings(align="auto", align_race_mask="gaussian"))
+    # a race under the learned mask loads the prior even when the method needs none
+    learned = match(src, tgt, "ini-zoomout-resolvent", replace(settings, align_race_mask="diffmask"))
+    assert learned.method == "ini-zoomout-resolvent" and len(learned.align_race) == len(out.align_race)
 
 
 def test_sampled_cheap_maps_score_the_distortion_samples_and_find_the_rotation(small_creature):

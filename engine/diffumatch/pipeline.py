@@ -509,7 +509,8 @@ def match(source: PreparedShape, target: PreparedShape, method: str = "ini-zoomo
         p2p = spatial_nearest(source, target)
         out = Correspondence(p2p, np.zeros((0, 0), np.float32), np.zeros((0, 0), np.float32), method)
     elif method in METHODS:
-        if method in NEEDS_PRIOR and prior is None:
+        race_needs_prior = settings.align == "auto" and settings.align_race_mask == "diffmask"
+        if (method in NEEDS_PRIOR or race_needs_prior) and prior is None:
             from .prior.weights import load_prior
 
             prior = load_prior(settings.prior_path, settings.device)
