@@ -263,7 +263,7 @@ def cmd_demo_meshes(args) -> int:
 def build_parser() -> argparse.ArgumentParser:
     from .align import RACE_CRITERIA
     from .distill import ESTIMATORS
-    from .pipeline import METHODS, MODE_ALIASES, MatchSettings
+    from .pipeline import MASK_KINDS, METHODS, MODE_ALIASES, MatchSettings
     from .prior.denoiser import DiTConfig
     from .prior.precond import PRECONDS
     from .prior.train import TrainConfig
@@ -297,7 +297,7 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--align-race-draws", type=int, default=None, metavar="N",
                         help="fast modes with --align auto: judge each raced rotation by the mean over its map and "
                              "those of N - 1 other random networks (default %d)" % MatchSettings.align_race_draws)
-        sp.add_argument("--align-race-mask", default=None, choices=["", "laplacian", "resolvent", "diffmask"],
+        sp.add_argument("--align-race-mask", default=None, choices=["", *MASK_KINDS],
                         help="fast modes with --align auto: the mask of the raced and polished maps; the winning "
                              "rotation then gets the method's own map (default: the method's own mask)")
         sp.add_argument("--align-polish", type=int, default=None, metavar="N",

@@ -284,6 +284,7 @@ METHODS = ("spatial-nearest", "ini-zoomout-laplacian", "ini-zoomout-resolvent", 
 MODE_ALIASES = {"laplacian": "ini-zoomout-laplacian", "resolvent": "ini-zoomout-resolvent",
                 "fast": "ini-zoomout-diffmask", "full": "diffumatch"}
 NEEDS_PRIOR = ("ini-zoomout-diffmask", "diffumatch")
+MASK_KINDS = tuple(m[len("ini-zoomout-"):] for m in METHODS if m.startswith("ini-zoomout-"))  # the fast modes' masks
 
 
 def _run_and_race(source, target, method, settings: MatchSettings, prior, rotation, alignment, progress,
@@ -408,8 +409,6 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
 
     s = settings
     race_kind = s.align_race_mask or kind
-    if race_kind not in ("laplacian", "resolvent", "diffmask"):
-        raise ValueError(f"race mask must be 'laplacian', 'resolvent' or 'diffmask', not '{race_kind}'")
     t0 = time.perf_counter()
     A_t = target_descriptor_coefficients(target, s)
     t_target = time.perf_counter() - t0
@@ -516,6 +515,8 @@ def match(source: PreparedShape, target: PreparedShape, method: str = "ini-zoomo
             prior = load_prior(settings.prior_path, settings.device)
         if settings.align not in ("auto", "none"):
             raise ValueError(f"align must be 'auto' or 'none', not '{settings.align}'")
+        if settings.align_race_mask and settings.align_race_mask not in MASK_KINDS:
+            raise ValueError(f"race mask must be one of {', '.join(MASK_KINDS)}, not '{settings.align_race_mask}'")
         rotation, t_align, alignment = source_rotation, 0.0, None
         if rotation is None and settings.align == "auto":
             from .align import estimate_rotation
