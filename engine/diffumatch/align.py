@@ -198,8 +198,8 @@ def probe_rotation(source: PreparedShape, target: PreparedShape, prior, settings
     return Alignment(refined(best), scores[best], scores, len(cands), [refined(i) for i in close], distortion)
 
 
-RACE_CRITERIA = ("orientation", "distortion", "coverage", "rigidity")
-LOWER_IS_BETTER = ("distortion", "rigidity")  # the criteria that judge a smaller value better
+RACE_CRITERIA = ("orientation", "distortion", "coverage", "rigidity", "mixing")
+LOWER_IS_BETTER = ("distortion", "rigidity", "mixing")  # the criteria that judge a smaller value better
 
 
 def map_coverage(source: PreparedShape, p2p: np.ndarray) -> float:
@@ -250,11 +250,50 @@ def map_rigidity(source: PreparedShape, target: PreparedShape, p2p: np.ndarray, 
     return float(np.median(np.sqrt(residual_sq / np.maximum(radius_sq, 1e-30))))
 
 
-def map_judges(alignment: Alignment, source: PreparedShape, target: PreparedShape, p2p: np.ndarray) -> dict:
+def map_frequency_mixing(source: PreparedShape, target: PreparedShape, p2p: np.ndarray, k_start: int,
+                         k_end: int, *, n_samples: int = 2000, band: float = 0.03) -> float:
+    """How much the target -> source map ``p2p`` (n_T,) mixes frequencies once refined.
+
+    The map's (k_start, k_start) functional map is refined by ZoomOut to ``k_end`` (its
+    intermediate point maps on ``n_samples`` target samples, as ``MatchSettings.zoomout_samples``
+    does), and the share of that map's energy outside the band where the two shapes'
+    eigenvalues agree (``|log lambda_T,i - log lambda_S,j| <= band``, constants left out) is
+    returned: an isometry commutes with the Laplacians, so it sends each eigenfunction to ones
+    of the same frequency. A person's front/back swap is the right map through the body's
+    two near-reflective symmetries, close to an isometry of the body taken as cylinders and so
+    as proper, covering and undistorted as the right map at the race's size; it is no
+    symmetry of the face, hands and feet, which only the higher frequencies resolve, so its
+    refined map spreads over other frequencies. In [0, 1]; compare only maps between the same
+    two shapes.
+    """
+    k_end = min(k_end, source.evecs.shape[1], target.evecs.shape[1])
+    k_start = min(k_start, k_end)
+    samples = None
+    if k_end < n_samples < target.n_verts:
+        idx, w = target.quadrature_samples(n_samples)
+        samples = (torch.as_tensor(idx), torch.as_tensor(w, dtype=torch.float32))
+    log_t = np.log(np.maximum(target.evals[1:k_end], 1e-12))
+    log_s = np.log(np.maximum(source.evals[1:k_end], 1e-12))
+    outside = torch.as_tensor(np.abs(log_t[:, None] - log_s[None]) > band)  # (k_end - 1, k_end - 1)
+    ops_s, ops_t = source.torch_ops(), target.torch_ops()
+    C = fmaps.p2p_to_fmap(torch.as_tensor(p2p), ops_s["evecs"][:, :k_start], ops_t["evecs"][:, :k_start],
+                          ops_t["mass"])
+    C, _ = fmaps.zoomout(C, ops_s["evecs"], ops_t["evecs"], ops_t["mass"], k_end, 5, final_p2p=False,
+                         samples=samples)
+    energy = C[1:, 1:] ** 2
+    return float(energy[outside].sum() / energy.sum().clamp_min(1e-30))
+
+
+def map_judges(alignment: Alignment, source: PreparedShape, target: PreparedShape, p2p: np.ndarray,
+               mixing_k: tuple[int, int] | None = None) -> dict:
     """Every race criterion of one target -> source map: ``distortion`` (needs
-    ``alignment.distortion``), ``orientation``, ``coverage`` and ``rigidity``."""
-    return {"distortion": alignment.distortion(p2p), "orientation": orientation_score(source, target, p2p),
-            "coverage": map_coverage(source, p2p), "rigidity": map_rigidity(source, target, p2p)}
+    ``alignment.distortion``), ``orientation``, ``coverage``, ``rigidity``, and with
+    ``mixing_k`` = (k_start, k_end) ``mixing`` (:func:`map_frequency_mixing`, a ZoomOut)."""
+    judges = {"distortion": alignment.distortion(p2p), "orientation": orientation_score(source, target, p2p),
+              "coverage": map_coverage(source, p2p), "rigidity": map_rigidity(source, target, p2p)}
+    if mixing_k is not None:
+        judges["mixing"] = map_frequency_mixing(source, target, p2p, *mixing_k)
+    return judges
 
 
 def best_judged(runs: list, by: str) -> int:
@@ -264,7 +303,7 @@ def best_judged(runs: list, by: str) -> int:
 
 
 def race_runners_up(first, alignment: Alignment, run, source: PreparedShape, target: PreparedShape,
-                    *, by: str) -> tuple[int, list]:
+                    *, by: str, mixing_k: tuple[int, int] | None = None) -> tuple[int, list]:
     """Run the full method from each of ``alignment.runners_up`` and judge the final maps.
 
     ``by`` is one of :data:`RACE_CRITERIA` (``MatchSettings.align_race_by`` holds the default).
@@ -278,8 +317,9 @@ def race_runners_up(first, alignment: Alignment, run, source: PreparedShape, tar
     ``by="distortion"`` keeps the least distorted map, which cannot tell a person's
     front/back swap from the right map (FAUST_r 080 -> 092: 0.1433 swapped against 0.1432
     right). ``by="rigidity"`` keeps the map that moves small patches most rigidly
-    (:func:`map_rigidity`). Figures: docs/BENCHMARKS.md, "Racing the runner-up" and
-    "Polishing every candidate".
+    (:func:`map_rigidity`). ``by="mixing"`` keeps the map whose ZoomOut from its size
+    ``mixing_k[0]`` to ``mixing_k[1]`` mixes frequencies least (:func:`map_frequency_mixing`).
+    Figures: docs/BENCHMARKS.md, "Racing the runner-up" and "Polishing every candidate".
 
     Args:
         first: the result (with a ``p2p`` (n_T,) attribute) of the run from ``alignment.rotation``.
@@ -287,13 +327,16 @@ def race_runners_up(first, alignment: Alignment, run, source: PreparedShape, tar
     Returns:
         (winner, runs): the index of the kept run, and per run (the first run's first) a dict
         with its ``rotation`` (3, 3), ``result``, and its final map's judges
-        (:func:`map_judges`: ``distortion``, ``orientation``, ``coverage``, ``rigidity``).
+        (:func:`map_judges`: ``distortion``, ``orientation``, ``coverage``, ``rigidity``, and
+        ``mixing`` with ``mixing_k``).
     """
     if by not in RACE_CRITERIA:
         raise ValueError(f"race criterion must be one of {', '.join(RACE_CRITERIA)}, not '{by}'")
+    if by == "mixing" and mixing_k is None:
+        raise ValueError("the race by mixing needs mixing_k = (k_start, k_end)")
 
     def judged(R, result):
-        return {"rotation": R, "result": result, **map_judges(alignment, source, target, result.p2p)}
+        return {"rotation": R, "result": result, **map_judges(alignment, source, target, result.p2p, mixing_k)}
 
     runs = [judged(alignment.rotation, first)]
     runs += [judged(R, run(k, R)) for k, R in enumerate(alignment.runners_up, 1)]

@@ -311,7 +311,7 @@ def build_parser() -> argparse.ArgumentParser:
                              "(default %g)" % MatchSettings.align_polish_full_min_deg)
         sp.add_argument("--align-race-by", default=None, choices=list(RACE_CRITERIA),
                         help="full mode: how the race judges the final maps (default %s)" % MatchSettings.align_race_by)
-        sp.add_argument("--align-fast-race-by", default=None, choices=["coverage", "rigidity"],
+        sp.add_argument("--align-fast-race-by", default=None, choices=["coverage", "rigidity", "mixing"],
                         help="fast modes: how the race judges the polished maps, and the polish its runs "
                              "(default %s)" % MatchSettings.align_fast_race_by)
         sp.add_argument("--no-mirror-check", action="store_true",

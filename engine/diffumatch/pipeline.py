@@ -349,7 +349,8 @@ def _run_and_race(source, target, method, settings: MatchSettings, prior, rotati
         from .align import race_runners_up
 
         t1, first_timings = time.perf_counter(), out.timings
-        winner, race = race_runners_up(out, alignment, run, source, target, by=settings.align_race_by)
+        winner, race = race_runners_up(out, alignment, run, source, target, by=settings.align_race_by,
+                                       mixing_k=(settings.k_final,) * 2 if settings.align_race_by == "mixing" else None)
         out, out.rotation = race[winner]["result"], race[winner]["rotation"]
         out.timings = {**first_timings, "align_race": time.perf_counter() - t1}
         _record_race(out, race, winner)
@@ -378,7 +379,7 @@ def _polish(out: Correspondence, run, source, target, rounds: int, min_deg: floa
 
 def _record_race(out: Correspondence, race: list, winner: int) -> None:
     out.align_race = [{"distortion": r["distortion"], "orientation": r["orientation"], "coverage": r["coverage"],
-                       "rigidity": r["rigidity"], "polish_runs": max(len(r["result"].align_polish) - 1, 0),
+                       "rigidity": r["rigidity"], **({"mixing": r["mixing"]} if "mixing" in r else {}), "polish_runs": max(len(r["result"].align_polish) - 1, 0),
                        "draws": r.get("draws", []), "p2p": r["result"].p2p} for r in race]
     out.align_race_winner = winner
 
@@ -405,7 +406,7 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
     another mask than the method's, the race's and polish's maps use that mask and the
     winning rotation gets the method's own map, from scratch.
     """
-    from .align import best_judged, map_coverage, map_rigidity, race_runners_up
+    from .align import best_judged, map_coverage, map_frequency_mixing, map_rigidity, race_runners_up
 
     s = settings
     race_kind = s.align_race_mask or kind
@@ -422,8 +423,14 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
     n_draws = s.align_race_draws if alignment.runners_up else 1
     draw_targets, draws = {}, {}  # seed offset -> the target's coefficients; candidate -> its draws' judge values
 
+    by = s.align_fast_race_by
+    mixing_k = (race_settings.k_final, s.k_final)  # the race's maps, judged refined to the final size
+    keep_by = by if by in ("coverage", "rigidity") else "coverage"  # the polish compares one candidate's refits
+
     def judge(p2p):
-        return map_coverage(source, p2p) if s.align_fast_race_by == "coverage" else map_rigidity(source, target, p2p)
+        if by == "mixing":
+            return map_frequency_mixing(source, target, p2p, *mixing_k)
+        return map_coverage(source, p2p) if by == "coverage" else map_rigidity(source, target, p2p)
 
     def polished_run(k, R):
         """Candidate k's map from R, polished: the kept run's map, with its ``rotation``."""
@@ -431,7 +438,7 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
         out.rotation = R
         if s.align_polish > 0:
             _polish(out, lambda j, Q: run(k, j, Q), source, target, s.align_polish,
-                    s.align_polish_min_deg, keep_by=s.align_fast_race_by)
+                    s.align_polish_min_deg, keep_by=keep_by)
         draws[k] = []
         for d in range(1, n_draws):  # other random networks: one network's map of a candidate is one draw
             ds = replace(race_settings, seed=s.seed + d)
@@ -445,12 +452,12 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
     t0 = time.perf_counter()
     out = polished_run(0, alignment.rotation)
     if alignment.runners_up:
-        winner, race = race_runners_up(out, alignment, polished_run, source, target, by=s.align_fast_race_by)
+        winner, race = race_runners_up(out, alignment, polished_run, source, target, by=by,
+                                       mixing_k=mixing_k if by == "mixing" else None)
         for k, r in enumerate(race):  # each run's polished rotation, not the one it started from
             r["rotation"] = r["result"].rotation
             r["draws"] = draws[k]
         if n_draws > 1:  # judged by the mean over each candidate's draws
-            by = s.align_fast_race_by
             winner = best_judged([{by: float(np.mean([r[by]] + r["draws"]))} for r in race], by)
         out = race[winner]["result"]
         # the race's own cost is the losers' runs and polish and the judging; the winner's are its map's
