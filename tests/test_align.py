@@ -392,6 +392,49 @@ def test_rigidity_tells_a_rigid_map_from_a_swap_and_a_scramble(small_creature):
     assert map_rigidity(src, src, swapped) == pytest.approx(values[0])  # the target's pose does not count
 
 
+def test_mixing_tells_an_isometry_from_a_swap_and_a_scramble(small_creature):
+    from scipy.spatial import cKDTree
+
+    from diffumatch.align import map_frequency_mixing
+
+    v, f = small_creature
+    R = Rotation.from_euler("xyz", [50, -120, 25], degrees=True).as_matrix()
+    src, tgt = prepare_shape(v, f, k=60), prepare_shape(v @ R.T, f, k=60)
+    ident = np.arange(len(v))
+    w, axes = np.linalg.eigh(np.cov(src.verts.T))
+    turn = Rotation.from_rotvec(np.pi * axes[:, 0]).as_matrix()
+    swapped = cKDTree(src.verts).query(src.verts @ turn.T)[1]  # head <-> tail: no isometry of this creature
+    near = cKDTree(src.verts).query(src.verts, 4)[1]
+    jittered = near[np.arange(len(v)), np.random.default_rng(1).integers(1, 4, len(v))]  # each to a neighbour
+    scrambled = np.random.default_rng(0).permutation(len(v))
+    values = [map_frequency_mixing(src, tgt, m, 30, 60) for m in (ident, jittered, swapped, scrambled)]
+    # an isometry keeps each eigenfunction's frequency, and ZoomOut turns a jittered copy of it back
+    # into it; a swap and a scramble spread over other frequencies (measured: 0, 0, 0.758, 0.947)
+    assert values[0] < 1e-3 and values[1] < 1e-3
+    assert 0.5 < values[2] < values[3]
+    assert map_frequency_mixing(src, tgt, swapped, 30, 500) == pytest.approx(values[2])  # sizes clamp to the bases
+
+
+def test_the_fast_race_can_judge_by_mixing(small_creature):
+    from diffumatch.align import map_frequency_mixing
+    from diffumatch.pipeline import MatchSettings, match
+
+    v, f = _elongated(small_creature)
+    R = Rotation.from_euler("xyz", [50, -120, 25], degrees=True).as_matrix()
+    src, tgt = prepare_shape(v, f, k=60), prepare_shape(v @ R.T, f, k=60)
+    settings = MatchSettings(align="auto", k_final=50, align_race_k=40, align_fast_race_by="mixing")
+    out = match(src, tgt, "ini-zoomout-resolvent", settings)
+    assert len(out.align_race) >= 2 and _angle_deg(out.rotation, R) < 3.0
+    # each raced map is judged refined from the race's size to the final one; the least mixing wins
+    values = [r["mixing"] for r in out.align_race]
+    assert out.align_race_winner == int(np.argmin(values))
+    assert values[0] == pytest.approx(map_frequency_mixing(src, tgt, out.align_race[0]["p2p"], 40, 50))
+    # the polish still keeps each candidate's refit by coverage
+    cov = match(src, tgt, "ini-zoomout-resolvent", MatchSettings(align="auto", k_final=50, align_race_k=40))
+    assert [r["polish_runs"] for r in cov.align_race] == [r["polish_runs"] for r in out.align_race]
+    assert all("mixing" not in r for r in cov.align_race)
+
+
 def test_polish_can_keep_the_most_rigid_run(small_creature):
     from diffumatch.pipeline import MatchSettings, ini_zoomout
 
