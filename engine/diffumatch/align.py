@@ -284,16 +284,30 @@ def map_frequency_mixing(source: PreparedShape, target: PreparedShape, p2p: np.n
     return float(energy[outside].sum() / energy.sum().clamp_min(1e-30))
 
 
+def map_judge(by: str, source: PreparedShape, target: PreparedShape, p2p: np.ndarray,
+              mixing_k: tuple[int, int] | None = None) -> float:
+    """One race criterion of a target -> source map that needs no :class:`Alignment`:
+    ``orientation``, ``coverage``, ``rigidity``, or ``mixing`` (with ``mixing_k`` = (k_start, k_end))."""
+    if by == "orientation":
+        return orientation_score(source, target, p2p)
+    if by == "coverage":
+        return map_coverage(source, p2p)
+    if by == "rigidity":
+        return map_rigidity(source, target, p2p)
+    if by == "mixing":
+        if mixing_k is None:
+            raise ValueError("judging by mixing needs mixing_k = (k_start, k_end)")
+        return map_frequency_mixing(source, target, p2p, *mixing_k)
+    raise ValueError(f"no map criterion '{by}'")
+
+
 def map_judges(alignment: Alignment, source: PreparedShape, target: PreparedShape, p2p: np.ndarray,
                mixing_k: tuple[int, int] | None = None) -> dict:
     """Every race criterion of one target -> source map: ``distortion`` (needs
     ``alignment.distortion``), ``orientation``, ``coverage``, ``rigidity``, and with
     ``mixing_k`` = (k_start, k_end) ``mixing`` (:func:`map_frequency_mixing`, a ZoomOut)."""
-    judges = {"distortion": alignment.distortion(p2p), "orientation": orientation_score(source, target, p2p),
-              "coverage": map_coverage(source, p2p), "rigidity": map_rigidity(source, target, p2p)}
-    if mixing_k is not None:
-        judges["mixing"] = map_frequency_mixing(source, target, p2p, *mixing_k)
-    return judges
+    names = ("orientation", "coverage", "rigidity") + (("mixing",) if mixing_k is not None else ())
+    return {"distortion": alignment.distortion(p2p), **{c: map_judge(c, source, target, p2p, mixing_k) for c in names}}
 
 
 def best_judged(runs: list, by: str) -> int:
@@ -333,7 +347,7 @@ def race_runners_up(first, alignment: Alignment, run, source: PreparedShape, tar
     if by not in RACE_CRITERIA:
         raise ValueError(f"race criterion must be one of {', '.join(RACE_CRITERIA)}, not '{by}'")
     if by == "mixing" and mixing_k is None:
-        raise ValueError("the race by mixing needs mixing_k = (k_start, k_end)")
+        raise ValueError("judging by mixing needs mixing_k = (k_start, k_end)")
 
     def judged(R, result):
         return {"rotation": R, "result": result, **map_judges(alignment, source, target, result.p2p, mixing_k)}

@@ -406,7 +406,7 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
     another mask than the method's, the race's and polish's maps use that mask and the
     winning rotation gets the method's own map, from scratch.
     """
-    from .align import best_judged, map_coverage, map_frequency_mixing, map_rigidity, race_runners_up
+    from .align import best_judged, map_judge, race_runners_up
 
     s = settings
     race_kind = s.align_race_mask or kind
@@ -428,9 +428,7 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
     keep_by = by if by in ("coverage", "rigidity") else "coverage"  # the polish compares one candidate's refits
 
     def judge(p2p):
-        if by == "mixing":
-            return map_frequency_mixing(source, target, p2p, *mixing_k)
-        return map_coverage(source, p2p) if by == "coverage" else map_rigidity(source, target, p2p)
+        return map_judge(by, source, target, p2p, mixing_k)
 
     def polished_run(k, R):
         """Candidate k's map from R, polished: the kept run's map, with its ``rotation``."""
