@@ -433,6 +433,15 @@ def test_the_fast_race_can_judge_by_mixing(small_creature):
     cov = match(src, tgt, "ini-zoomout-resolvent", MatchSettings(align="auto", k_final=50, align_race_k=40))
     assert [r["polish_runs"] for r in cov.align_race] == [r["polish_runs"] for r in out.align_race]
     assert all("mixing" not in r for r in cov.align_race)
+    # with a margin, coverage picks and a clearly less mixing map overrules it
+    for margin in (0.01, 2.0):
+        both = match(src, tgt, "ini-zoomout-resolvent", MatchSettings(align="auto", k_final=50, align_race_k=40,
+                                                                     align_race_mixing_margin=margin))
+        assert [r["mixing"] for r in both.align_race] == pytest.approx(values)
+        by_cov = int(np.argmax([r["coverage"] for r in both.align_race]))
+        overrule = min(values) < values[by_cov] - margin
+        assert both.align_race_winner == (int(np.argmin(values)) if overrule else by_cov)
+    assert both.align_race_winner == cov.align_race_winner and np.array_equal(both.p2p, cov.p2p)
 
 
 def test_polish_can_keep_the_most_rigid_run(small_creature):

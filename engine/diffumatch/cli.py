@@ -31,6 +31,8 @@ def _settings(args):
         s.align_race_by = args.align_race_by
     if getattr(args, "align_fast_race_by", None):
         s.align_fast_race_by = args.align_fast_race_by
+    if getattr(args, "align_race_mixing_margin", None) is not None:
+        s.align_race_mixing_margin = args.align_race_mixing_margin
     if getattr(args, "align_fast_race", None) is not None:
         s.align_fast_race = args.align_fast_race
     if getattr(args, "align_race_draws", None) is not None:
@@ -314,6 +316,10 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--align-fast-race-by", default=None, choices=["coverage", "rigidity", "mixing"],
                         help="fast modes: how the race judges the polished maps, and the polish its runs "
                              "(default %s)" % MatchSettings.align_fast_race_by)
+        sp.add_argument("--align-race-mixing-margin", type=float, default=None, metavar="M",
+                        help="fast modes with --align auto: the race's pick gives way to a candidate whose map, "
+                             "refined to the final size, mixes frequencies less by more than M (default %g: off)"
+                             % MatchSettings.align_race_mixing_margin)
         sp.add_argument("--no-mirror-check", action="store_true",
                         help="keep a mirrored (orientation-reversing) map as the method returns it")
 

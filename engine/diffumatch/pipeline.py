@@ -65,6 +65,8 @@ class MatchSettings:
     align_race_k: int = 60         # fast modes: the race compares maps refined to this size
     align_race_draws: int = 1      # fast modes: judge each raced candidate by the mean over its polished map and
     # the maps of networks of this many - 1 further seeds from its polished rotation (_race_fast)
+    align_race_mixing_margin: float = 0.0  # fast modes, > 0: the race's pick gives way to a candidate whose map,
+    # refined to k_final, mixes frequencies less by more than this (align.map_frequency_mixing); 0: off
     align_race_mask: str = ""      # fast modes: the mask of the race's and polish's maps ("": the method's own);
     # the winning rotation then gets the method's own map (_race_fast)
     align_polish: int = 3          # fast modes: rigid refits of each race candidate through its own map (0: off);
@@ -450,13 +452,18 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
     t0 = time.perf_counter()
     out = polished_run(0, alignment.rotation)
     if alignment.runners_up:
+        margin = s.align_race_mixing_margin
         winner, race = race_runners_up(out, alignment, polished_run, source, target, by=by,
-                                       mixing_k=mixing_k if by == "mixing" else None)
+                                       mixing_k=mixing_k if by == "mixing" or margin > 0 else None)
         for k, r in enumerate(race):  # each run's polished rotation, not the one it started from
             r["rotation"] = r["result"].rotation
             r["draws"] = draws[k]
         if n_draws > 1:  # judged by the mean over each candidate's draws
             winner = best_judged([{by: float(np.mean([r[by]] + r["draws"]))} for r in race], by)
+        if margin > 0:  # a clearly less mixing map overrules the race's criterion
+            least = best_judged(race, "mixing")
+            if race[least]["mixing"] < race[winner]["mixing"] - margin:
+                winner = least
         out = race[winner]["result"]
         # the race's own cost is the losers' runs and polish and the judging; the winner's are its map's
         out.timings = {**out.timings, "align_race": time.perf_counter() - t0 - sum(out.timings.values())}
