@@ -101,7 +101,7 @@ class Correspondence:
             (align.race_runners_up; full mode: whole runs, fast modes: maps refined to
             ``MatchSettings.align_race_k``, each after its own polish): per run, the first's
             first, a dict with its map ``p2p`` (n_T,), its ``distortion``, ``orientation``,
-            ``coverage`` and ``rigidity`` (align.map_judges), ``polish_runs``, the runs
+            ``coverage``, ``rigidity`` and, when judged, ``mixing`` (align.map_judges), ``polish_runs``, the runs
             its polish added, and ``draws`` (fast modes), the race judge's values of the maps
             of its other networks (``MatchSettings.align_race_draws``); align_race_winner:
             the index of the run kept.
@@ -381,7 +381,8 @@ def _polish(out: Correspondence, run, source, target, rounds: int, min_deg: floa
 
 def _record_race(out: Correspondence, race: list, winner: int) -> None:
     out.align_race = [{"distortion": r["distortion"], "orientation": r["orientation"], "coverage": r["coverage"],
-                       "rigidity": r["rigidity"], **({"mixing": r["mixing"]} if "mixing" in r else {}), "polish_runs": max(len(r["result"].align_polish) - 1, 0),
+                       "rigidity": r["rigidity"], **({"mixing": r["mixing"]} if "mixing" in r else {}),
+                       "polish_runs": max(len(r["result"].align_polish) - 1, 0),
                        "draws": r.get("draws", []), "p2p": r["result"].p2p} for r in race]
     out.align_race_winner = winner
 
@@ -406,7 +407,13 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
     of a candidate is one draw, and a right candidate's draw can be rougher than a person's
     front/back swap. With ``settings.align_race_mask`` set to
     another mask than the method's, the race's and polish's maps use that mask and the
-    winning rotation gets the method's own map, from scratch.
+    winning rotation gets the method's own map, from scratch. With
+    ``settings.align_race_mixing_margin`` > 0, each raced map is also refined to ``k_final`` and
+    judged by how much it mixes frequencies (:func:`~diffumatch.align.map_frequency_mixing`);
+    a map that mixes less than the race's pick by more than the margin overrules it. A
+    person's front/back swap covers as much of the source as the right map, but its refined
+    map mixes more (docs/BENCHMARKS.md, "Judging the race by how much a refined map mixes
+    frequencies").
     """
     from .align import best_judged, map_judge, race_runners_up
 
