@@ -114,10 +114,15 @@ def _elongated(small_creature):
     return v * np.array([2.0, 1.0, 0.7]), f
 
 
-def test_plausible_candidates_keep_the_long_axis(small_creature):
+def _rotated_elongated_pair(small_creature):
+    """(source, rotated target, R): the elongated creature and a copy turned by R, k = 60."""
     v, f = _elongated(small_creature)
     R = Rotation.from_euler("xyz", [50, -120, 25], degrees=True).as_matrix()
-    src, tgt = prepare_shape(v, f, k=60), prepare_shape(v @ R.T, f, k=60)
+    return prepare_shape(v, f, k=60), prepare_shape(v @ R.T, f, k=60), R
+
+
+def test_plausible_candidates_keep_the_long_axis(small_creature):
+    src, tgt, R = _rotated_elongated_pair(small_creature)
     cands = plausible_rotations(src, tgt)
     assert len(cands) < 24 and len(cands) % 4 == 0
     assert min(_angle_deg(Q, R) for Q in cands) < 3.0  # the true rotation is still a candidate
@@ -160,9 +165,7 @@ def test_full_mode_match_races_the_runner_up(small_creature):
     from diffumatch.pipeline import MatchSettings, match
     from diffumatch.zeroshot import ZeroShotSettings
 
-    v, f = _elongated(small_creature)
-    R = Rotation.from_euler("xyz", [50, -120, 25], degrees=True).as_matrix()
-    src, tgt = prepare_shape(v, f, k=60), prepare_shape(v @ R.T, f, k=60)
+    src, tgt, R = _rotated_elongated_pair(small_creature)
     zs = ZeroShotSettings(iterations=2, net=FeatureNetSettings(k_eig=60))
     stages = []
     out = match(src, tgt, "diffumatch", MatchSettings(zero_shot=zs, align="auto", align_race_ratio=np.inf),
@@ -180,9 +183,7 @@ def test_full_mode_polish_reruns_from_the_refit_and_keeps_the_kept_runs_map(smal
     from diffumatch.pipeline import MatchSettings, match
     from diffumatch.zeroshot import ZeroShotSettings
 
-    v, f = _elongated(small_creature)
-    R = Rotation.from_euler("xyz", [50, -120, 25], degrees=True).as_matrix()
-    src, tgt = prepare_shape(v, f, k=60), prepare_shape(v @ R.T, f, k=60)
+    src, tgt, R = _rotated_elongated_pair(small_creature)
     zs = ZeroShotSettings(iterations=2, net=FeatureNetSettings(k_eig=60))
     settings = MatchSettings(zero_shot=zs, align="auto", align_race_ratio=0.0, align_polish_full=2,
                              align_polish_full_min_deg=0.0)  # every refit turns by more: both rounds run
@@ -213,9 +214,7 @@ def test_full_mode_polish_reruns_from_the_refit_and_keeps_the_kept_runs_map(smal
 def test_fast_mode_races_distinct_candidates_and_keeps_the_winners_rotation(small_creature):
     from diffumatch.pipeline import MatchSettings, match
 
-    v, f = _elongated(small_creature)
-    R = Rotation.from_euler("xyz", [50, -120, 25], degrees=True).as_matrix()
-    src, tgt = prepare_shape(v, f, k=60), prepare_shape(v @ R.T, f, k=60)
+    src, tgt, R = _rotated_elongated_pair(small_creature)
     al = estimate_rotation(src, tgt, n_race=3)
     assert 1 <= len(al.runners_up) <= 2 and al.distortion is not None
     kept = [al.rotation] + al.runners_up
@@ -248,9 +247,7 @@ def test_the_race_can_judge_the_mean_over_several_networks(small_creature):
     from diffumatch.align import map_coverage
     from diffumatch.pipeline import MatchSettings, ini_zoomout, match, target_descriptor_coefficients
 
-    v, f = _elongated(small_creature)
-    R = Rotation.from_euler("xyz", [50, -120, 25], degrees=True).as_matrix()
-    src, tgt = prepare_shape(v, f, k=60), prepare_shape(v @ R.T, f, k=60)
+    src, tgt, R = _rotated_elongated_pair(small_creature)
     base = dict(align="auto", k_final=50, align_race_k=40)
     one = match(src, tgt, "ini-zoomout-resolvent", MatchSettings(**base))
     stages = []
@@ -277,9 +274,7 @@ def test_a_race_under_another_mask_gives_the_methods_own_map_from_its_winner(sma
 
     from diffumatch.pipeline import MatchSettings, match
 
-    v, f = _elongated(small_creature)
-    R = Rotation.from_euler("xyz", [50, -120, 25], degrees=True).as_matrix()
-    src, tgt = prepare_shape(v, f, k=60), prepare_shape(v @ R.T, f, k=60)
+    src, tgt, R = _rotated_elongated_pair(small_creature)
     settings = MatchSettings(align="auto", k_final=50, align_race_k=40, align_race_mask="laplacian")
     out = match(src, tgt, "ini-zoomout-resolvent", settings)
     assert out.method == "ini-zoomout-resolvent" and _angle_deg(out.rotation, R) < 3.0
@@ -302,9 +297,7 @@ def test_sampled_cheap_maps_score_the_distortion_samples_and_find_the_rotation(s
     from diffumatch.align import MapDistortion, _CheapScorer
     from diffumatch.pipeline import MatchSettings
 
-    v, f = _elongated(small_creature)
-    R = Rotation.from_euler("xyz", [50, -120, 25], degrees=True).as_matrix()
-    src, tgt = prepare_shape(v, f, k=60), prepare_shape(v @ R.T, f, k=60)
+    src, tgt, R = _rotated_elongated_pair(small_creature)
     distortion = MapDistortion(src, tgt, n_samples=50)
     m = tgt.n_verts // 2
     scorer = _CheapScorer(src, tgt, MatchSettings(), "resolvent", None, distortion, n_samples=m)
@@ -419,9 +412,7 @@ def test_the_fast_race_can_judge_by_mixing(small_creature):
     from diffumatch.align import map_frequency_mixing
     from diffumatch.pipeline import MatchSettings, match
 
-    v, f = _elongated(small_creature)
-    R = Rotation.from_euler("xyz", [50, -120, 25], degrees=True).as_matrix()
-    src, tgt = prepare_shape(v, f, k=60), prepare_shape(v @ R.T, f, k=60)
+    src, tgt, R = _rotated_elongated_pair(small_creature)
     settings = MatchSettings(align="auto", k_final=50, align_race_k=40, align_fast_race_by="mixing")
     out = match(src, tgt, "ini-zoomout-resolvent", settings)
     assert len(out.align_race) >= 2 and _angle_deg(out.rotation, R) < 3.0
@@ -464,9 +455,7 @@ def test_polish_can_keep_the_most_rigid_run(small_creature):
 
 
 def test_other_candidates_are_scored_when_no_plausible_map_is_good(small_creature):
-    v, f = _elongated(small_creature)
-    R = Rotation.from_euler("xyz", [50, -120, 25], degrees=True).as_matrix()
-    src, tgt = prepare_shape(v, f, k=60), prepare_shape(v @ R.T, f, k=60)
+    src, tgt, R = _rotated_elongated_pair(small_creature)
     n_plausible = len(plausible_rotations(src, tgt))
     assert estimate_rotation(src, tgt, expand_above=np.inf).n_candidates == n_plausible < 24
     al = estimate_rotation(src, tgt, expand_above=-1.0)
@@ -478,9 +467,7 @@ def test_alignment_ranks_with_any_mask(small_creature):
     from diffumatch.pipeline import MatchSettings
     from diffumatch.prior.weights import load_prior
 
-    v, f = _elongated(small_creature)
-    R = Rotation.from_euler("xyz", [50, -120, 25], degrees=True).as_matrix()
-    src, tgt = prepare_shape(v, f, k=60), prepare_shape(v @ R.T, f, k=60)
+    src, tgt, R = _rotated_elongated_pair(small_creature)
     for kind, prior in (("laplacian", None), ("diffmask", load_prior(None, "cpu"))):
         al = estimate_rotation(src, tgt, settings=MatchSettings(), prior=prior, mask_kind=kind)
         assert _angle_deg(al.rotation, R) < 3.0, kind
