@@ -199,6 +199,7 @@ def probe_rotation(source: PreparedShape, target: PreparedShape, prior, settings
 
 
 RACE_CRITERIA = ("orientation", "distortion", "coverage", "rigidity", "mixing")
+POLISH_CRITERIA = ("coverage", "rigidity")  # what the polish can keep its refits by (polish_rotation)
 LOWER_IS_BETTER = ("distortion", "rigidity", "mixing")  # the criteria that judge a smaller value better
 
 
@@ -268,18 +269,15 @@ def map_frequency_mixing(source: PreparedShape, target: PreparedShape, p2p: np.n
     """
     k_end = min(k_end, source.evecs.shape[1], target.evecs.shape[1])
     k_start = min(k_start, k_end)
-    samples = None
-    if k_end < n_samples < target.n_verts:
-        idx, w = target.quadrature_samples(n_samples)
-        samples = (torch.as_tensor(idx), torch.as_tensor(w, dtype=torch.float32))
     log_t = np.log(np.maximum(target.evals[1:k_end], 1e-12))
     log_s = np.log(np.maximum(source.evals[1:k_end], 1e-12))
     outside = torch.as_tensor(np.abs(log_t[:, None] - log_s[None]) > band)  # (k_end - 1, k_end - 1)
     ops_s, ops_t = source.torch_ops(), target.torch_ops()
     C = fmaps.p2p_to_fmap(torch.as_tensor(p2p), ops_s["evecs"][:, :k_start], ops_t["evecs"][:, :k_start],
                           ops_t["mass"])
-    C, _ = fmaps.zoomout(C, ops_s["evecs"], ops_t["evecs"], ops_t["mass"], k_end, 5, final_p2p=False,
-                         samples=samples)
+    # sampled only where there are more samples than basis functions, as sampled ZoomOut needs
+    zoomout = MatchSettings(zoomout_step=5, zoomout_samples=n_samples if n_samples > k_end else 0)
+    C, _ = refine_map(C, source, target, zoomout, k_end=k_end, final_p2p=False)
     energy = C[1:, 1:] ** 2
     return float(energy[outside].sum() / energy.sum().clamp_min(1e-30))
 
@@ -382,7 +380,7 @@ def polish_rotation(first, rotation: np.ndarray, run, source: PreparedShape, tar
         angle of the fit made from its map (0 for the last run when all ``rounds`` ran: no fit
         followed it).
     """
-    if keep_by not in ("coverage", "rigidity"):
+    if keep_by not in POLISH_CRITERIA:
         raise ValueError(f"polish criterion must be 'coverage' or 'rigidity', not '{keep_by}'")
 
     def judged(R, result):

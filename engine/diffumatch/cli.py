@@ -263,7 +263,7 @@ def cmd_demo_meshes(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from .align import RACE_CRITERIA
+    from .align import POLISH_CRITERIA, RACE_CRITERIA
     from .distill import ESTIMATORS
     from .pipeline import MASK_KINDS, METHODS, MODE_ALIASES, MatchSettings
     from .prior.denoiser import DiTConfig
@@ -313,7 +313,7 @@ def build_parser() -> argparse.ArgumentParser:
                              "(default %g)" % MatchSettings.align_polish_full_min_deg)
         sp.add_argument("--align-race-by", default=None, choices=list(RACE_CRITERIA),
                         help="full mode: how the race judges the final maps (default %s)" % MatchSettings.align_race_by)
-        sp.add_argument("--align-fast-race-by", default=None, choices=["coverage", "rigidity", "mixing"],
+        sp.add_argument("--align-fast-race-by", default=None, choices=[*POLISH_CRITERIA, "mixing"],
                         help="fast modes: how the race judges the polished maps, and the polish its runs "
                              "(default %s)" % MatchSettings.align_fast_race_by)
         sp.add_argument("--align-race-mixing-margin", type=float, default=None, metavar="M",

@@ -185,9 +185,11 @@ def descriptor_coefficients(source: PreparedShape, target: PreparedShape, settin
 
 
 def refine_map(C: torch.Tensor, source: PreparedShape, target: PreparedShape, settings: MatchSettings,
-               progress: Callable[[int, int], None] | None = None, k_end: int | None = None):
+               progress: Callable[[int, int], None] | None = None, k_end: int | None = None,
+               final_p2p: bool = True):
     """ZoomOut of a (k, k) map to ``k_end`` (default ``settings.k_final``) with the settings' step
-    and target sampling. Returns (C_end (k_end, k_end), p2p (n_T,) target -> source tensors)."""
+    and target sampling. Returns (C_end (k_end, k_end), p2p (n_T,) target -> source tensors;
+    None with ``final_p2p=False``, which skips the last point map)."""
     dev = settings.device
     ops_s, ops_t = source.torch_ops(dev), target.torch_ops(dev)
     samples = None
@@ -195,7 +197,7 @@ def refine_map(C: torch.Tensor, source: PreparedShape, target: PreparedShape, se
         idx, w = target.quadrature_samples(settings.zoomout_samples)
         samples = (torch.as_tensor(idx, device=dev), torch.as_tensor(w, dtype=ops_t["mass"].dtype, device=dev))
     return fmaps.zoomout(C, ops_s["evecs"], ops_t["evecs"], ops_t["mass"], k_end or settings.k_final,
-                         settings.zoomout_step, progress=progress, samples=samples)
+                         settings.zoomout_step, progress=progress, final_p2p=final_p2p, samples=samples)
 
 
 def initial_map(mask_kind: str, A_s: torch.Tensor, A_t: torch.Tensor, source: PreparedShape,
@@ -415,7 +417,7 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
     map mixes more (docs/BENCHMARKS.md, "Judging the race by how much a refined map mixes
     frequencies").
     """
-    from .align import best_judged, map_judge, race_runners_up
+    from .align import POLISH_CRITERIA, best_judged, map_judge, race_runners_up
 
     s = settings
     race_kind = s.align_race_mask or kind
@@ -434,7 +436,7 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
 
     by = s.align_fast_race_by
     mixing_k = (race_settings.k_final, s.k_final)  # the race's maps, judged refined to the final size
-    keep_by = by if by in ("coverage", "rigidity") else "coverage"  # the polish compares one candidate's refits
+    keep_by = by if by in POLISH_CRITERIA else "coverage"  # the polish compares one candidate's refits
 
     def judge(p2p):
         return map_judge(by, source, target, p2p, mixing_k)
