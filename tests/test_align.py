@@ -408,8 +408,50 @@ def test_mixing_tells_an_isometry_from_a_swap_and_a_scramble(small_creature):
     assert map_frequency_mixing(src, tgt, swapped, 30, 500) == pytest.approx(values[2])  # sizes clamp to the bases
 
 
+def test_maps_apart_tells_a_swap_from_a_neighbouring_map(small_creature):
+    from scipy.spatial import cKDTree
+
+    from diffumatch.align import maps_apart
+
+    v, f = _elongated(small_creature)
+    src = prepare_shape(v, f, k=20)
+    tgt = prepare_shape(v * 1.7, f, k=20)  # its own scale: the distance is measured on the source
+    ident = np.arange(len(v))
+    tree = cKDTree(src.verts)
+    near = tree.query(src.verts, 4)[1][:, 1]  # each vertex to a neighbour
+    swapped = tree.query(src.verts * np.array([-1.0, -1.0, 1.0]))[1]  # head <-> tail
+    assert maps_apart(src, tgt, ident, ident) == 0.0
+    assert maps_apart(src, tgt, ident, swapped) == pytest.approx(maps_apart(src, tgt, swapped, ident))
+    # a neighbour is a few edges away, a head/tail swap most of the body (measured: 0.035, 0.50)
+    assert maps_apart(src, tgt, ident, near) < 0.05 < 0.2 < maps_apart(src, tgt, ident, swapped)
+
+
+def test_only_a_clearly_less_mixing_swap_overrules_the_race(small_creature):
+    from scipy.spatial import cKDTree
+
+    from diffumatch.align import maps_apart, mixing_overrule
+
+    v, f = _elongated(small_creature)
+    src = prepare_shape(v, f, k=20)
+    tree = cKDTree(src.verts)
+    maps = {"pick": np.arange(len(v)), "near": tree.query(src.verts, 4)[1][:, 1],
+            "swap": tree.query(src.verts * np.array([-1.0, -1.0, 1.0]))[1]}
+
+    def race(**mixing):
+        return [{"mixing": m, "apart": maps_apart(src, src, maps["pick"], maps[name])} for name, m in mixing.items()]
+
+    def kept(runs, margin=0.01, apart=0.11):
+        return mixing_overrule(runs, 0, margin=margin, apart=apart)
+
+    assert kept(race(pick=0.80, near=0.70, swap=0.85)) == 0  # the less mixing map is the pick's neighbour
+    assert kept(race(pick=0.80, near=0.70, swap=0.75)) == 2  # the swap mixes clearly less
+    assert kept(race(pick=0.80, near=0.70, swap=0.795)) == 0  # ... by less than the margin
+    assert kept(race(pick=0.80, near=0.70, swap=0.85), apart=0.0) == 1  # every map may overrule
+    assert kept(race(pick=0.80, near=0.70, swap=0.75), apart=1e9) == 0
+
+
 def test_the_fast_race_can_judge_by_mixing(small_creature):
-    from diffumatch.align import map_frequency_mixing
+    from diffumatch.align import map_frequency_mixing, maps_apart
     from diffumatch.pipeline import MatchSettings, match
 
     src, tgt, R = _rotated_elongated_pair(small_creature)
@@ -424,15 +466,19 @@ def test_the_fast_race_can_judge_by_mixing(small_creature):
     cov = match(src, tgt, "ini-zoomout-resolvent", MatchSettings(align="auto", k_final=50, align_race_k=40))
     assert [r["polish_runs"] for r in cov.align_race] == [r["polish_runs"] for r in out.align_race]
     assert all("mixing" not in r for r in cov.align_race)
-    # with a margin, coverage picks and a clearly less mixing map overrules it
-    for margin in (0.01, 2.0):
-        both = match(src, tgt, "ini-zoomout-resolvent", MatchSettings(align="auto", k_final=50, align_race_k=40,
-                                                                     align_race_mixing_margin=margin))
+    # with a margin, coverage picks and a clearly less mixing map far enough from its map overrules it
+    for margin, apart in ((0.01, 0.0), (0.01, 0.11), (0.01, 1e9), (2.0, 0.0)):
+        both = match(src, tgt, "ini-zoomout-resolvent", MatchSettings(
+            align="auto", k_final=50, align_race_k=40, align_race_mixing_margin=margin, align_race_mixing_apart=apart))
         assert [r["mixing"] for r in both.align_race] == pytest.approx(values)
         by_cov = int(np.argmax([r["coverage"] for r in both.align_race]))
-        overrule = min(values) < values[by_cov] - margin
-        assert both.align_race_winner == (int(np.argmin(values)) if overrule else by_cov)
-    assert both.align_race_winner == cov.align_race_winner and np.array_equal(both.p2p, cov.p2p)
+        assert [r["apart"] for r in both.align_race] == pytest.approx(
+            [maps_apart(src, tgt, both.align_race[by_cov]["p2p"], r["p2p"]) for r in both.align_race])
+        far = [k for k, r in enumerate(both.align_race) if r["apart"] >= apart]
+        least = min(far, key=lambda k: values[k], default=by_cov)  # the pipeline applies align.mixing_overrule
+        assert both.align_race_winner == (least if values[least] < values[by_cov] - margin else by_cov)
+        if apart > 1e8 or margin > 1.0:  # no candidate can overrule: coverage's map
+            assert both.align_race_winner == cov.align_race_winner and np.array_equal(both.p2p, cov.p2p)
 
 
 def test_polish_can_keep_the_most_rigid_run(small_creature):

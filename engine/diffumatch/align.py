@@ -282,6 +282,18 @@ def map_frequency_mixing(source: PreparedShape, target: PreparedShape, p2p: np.n
     return float(energy[outside].sum() / energy.sum().clamp_min(1e-30))
 
 
+def maps_apart(source: PreparedShape, target: PreparedShape, p2p_a: np.ndarray, p2p_b: np.ndarray) -> float:
+    """How far apart two target -> source maps ``p2p_a``, ``p2p_b`` (n_T,) send the target:
+    the target-area-weighted mean straight-line distance between their images on the source,
+    over the square root of the source's area. A person's front/back swap of a map is about
+    0.2-0.5 away from it; two maps from candidate rotations a few tens of degrees apart that
+    both land the right way round are under about 0.1 (docs/BENCHMARKS.md, "Judging the race
+    by how much a refined map mixes frequencies")."""
+    gap = np.linalg.norm(source.verts[p2p_a] - source.verts[p2p_b], axis=1)
+    w = target.mass / max(float(target.mass.sum()), 1e-30)
+    return float((w * gap).sum() / np.sqrt(max(source.area, 1e-30)))
+
+
 def map_judge(by: str, source: PreparedShape, target: PreparedShape, p2p: np.ndarray,
               mixing_k: tuple[int, int] | None = None) -> float:
     """One race criterion of a target -> source map that needs no :class:`Alignment`:
@@ -312,6 +324,21 @@ def best_judged(runs: list, by: str) -> int:
     """The index of the best of ``runs`` (dicts holding the criterion ``by``); of equal ones the first."""
     values = np.array([r[by] for r in runs])
     return int(np.argmin(values) if by in LOWER_IS_BETTER else np.argmax(values))
+
+
+def mixing_overrule(race: list, winner: int, *, margin: float, apart: float) -> int:
+    """The race's pick ``winner`` after the mixing check: of the runs in ``race`` (dicts with
+    ``mixing`` and ``apart``, their map's :func:`maps_apart` from the pick's) at least
+    ``apart`` from the pick, the least mixing one replaces the pick if it mixes less by more
+    than ``margin``. A person's front/back swap of the right map covers as much of the source,
+    but its map refined to the final size mixes more; two maps of the right way round, a few
+    tens of degrees apart, differ in mixing by as much with no swap to tell (FAUST_r 081 -> 098:
+    0.7965 for a map 52.8 degrees off, 0.8174 for the right one, 0.096 apart)."""
+    far = [k for k, r in enumerate(race) if r["apart"] >= apart]
+    if not far:
+        return winner
+    least = far[best_judged([race[k] for k in far], "mixing")]
+    return least if race[least]["mixing"] < race[winner]["mixing"] - margin else winner
 
 
 def race_runners_up(first, alignment: Alignment, run, source: PreparedShape, target: PreparedShape,

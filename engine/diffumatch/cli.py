@@ -33,6 +33,8 @@ def _settings(args):
         s.align_fast_race_by = args.align_fast_race_by
     if getattr(args, "align_race_mixing_margin", None) is not None:
         s.align_race_mixing_margin = args.align_race_mixing_margin
+    if getattr(args, "align_race_mixing_apart", None) is not None:
+        s.align_race_mixing_apart = args.align_race_mixing_apart
     if getattr(args, "align_fast_race", None) is not None:
         s.align_fast_race = args.align_fast_race
     if getattr(args, "align_race_draws", None) is not None:
@@ -320,6 +322,10 @@ def build_parser() -> argparse.ArgumentParser:
                         help="fast modes with --align auto: the race's pick gives way to a candidate whose map, "
                              "refined to the final size, mixes frequencies less by more than M (default %g: off)"
                              % MatchSettings.align_race_mixing_margin)
+        sp.add_argument("--align-race-mixing-apart", type=float, default=None, metavar="D",
+                        help="... only a candidate whose map is at least D from the pick's (mean distance between "
+                             "their images over the root of the source's area; default %g)"
+                             % MatchSettings.align_race_mixing_apart)
         sp.add_argument("--no-mirror-check", action="store_true",
                         help="keep a mirrored (orientation-reversing) map as the method returns it")
 

@@ -67,6 +67,8 @@ class MatchSettings:
     # the maps of networks of this many - 1 further seeds from its polished rotation (_race_fast)
     align_race_mixing_margin: float = 0.0  # fast modes, > 0: the race's pick gives way to a candidate whose map,
     # refined to k_final, mixes frequencies less by more than this (align.map_frequency_mixing); 0: off
+    align_race_mixing_apart: float = 0.11  # ... and only a candidate whose map is at least this far from the pick's
+    # (align.maps_apart): a swap is 0.19-0.45 away, a tilted map of the right way round under 0.1 (FAUST_r 081 -> 098)
     align_race_mask: str = ""      # fast modes: the mask of the race's and polish's maps ("": the method's own);
     # the winning rotation then gets the method's own map (_race_fast)
     align_polish: int = 3          # fast modes: rigid refits of each race candidate through its own map (0: off);
@@ -101,7 +103,8 @@ class Correspondence:
             (align.race_runners_up; full mode: whole runs, fast modes: maps refined to
             ``MatchSettings.align_race_k``, each after its own polish): per run, the first's
             first, a dict with its map ``p2p`` (n_T,), its ``distortion``, ``orientation``,
-            ``coverage``, ``rigidity`` and, when judged, ``mixing`` (align.map_judges), ``polish_runs``, the runs
+            ``coverage``, ``rigidity`` and, when judged, ``mixing`` (align.map_judges) and ``apart``
+            (align.maps_apart from the race's pick before the mixing check), ``polish_runs``, the runs
             its polish added, and ``draws`` (fast modes), the race judge's values of the maps
             of its other networks (``MatchSettings.align_race_draws``); align_race_winner:
             the index of the run kept.
@@ -383,7 +386,7 @@ def _polish(out: Correspondence, run, source, target, rounds: int, min_deg: floa
 
 def _record_race(out: Correspondence, race: list, winner: int) -> None:
     out.align_race = [{"distortion": r["distortion"], "orientation": r["orientation"], "coverage": r["coverage"],
-                       "rigidity": r["rigidity"], **({"mixing": r["mixing"]} if "mixing" in r else {}),
+                       "rigidity": r["rigidity"], **({key: r[key] for key in ("mixing", "apart") if key in r}),
                        "polish_runs": max(len(r["result"].align_polish) - 1, 0),
                        "draws": r.get("draws", []), "p2p": r["result"].p2p} for r in race]
     out.align_race_winner = winner
@@ -412,12 +415,14 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
     winning rotation gets the method's own map, from scratch. With
     ``settings.align_race_mixing_margin`` > 0, each raced map is also refined to ``k_final`` and
     judged by how much it mixes frequencies (:func:`~diffumatch.align.map_frequency_mixing`);
-    a map that mixes less than the race's pick by more than the margin overrules it. A
-    person's front/back swap covers as much of the source as the right map, but its refined
-    map mixes more (docs/BENCHMARKS.md, "Judging the race by how much a refined map mixes
-    frequencies").
+    of the maps at least ``settings.align_race_mixing_apart`` from the race's pick
+    (:func:`~diffumatch.align.maps_apart`), the least mixing overrules the pick when it mixes
+    less by more than the margin. A person's front/back swap covers as much of the source as
+    the right map, but its refined map mixes more; between two maps of the right way round,
+    a few tens of degrees apart, mixing tells nothing that coverage does not
+    (docs/BENCHMARKS.md, "Judging the race by how much a refined map mixes frequencies").
     """
-    from .align import POLISH_CRITERIA, best_judged, map_judge, race_runners_up
+    from .align import POLISH_CRITERIA, best_judged, map_judge, maps_apart, mixing_overrule, race_runners_up
 
     s = settings
     race_kind = s.align_race_mask or kind
@@ -469,10 +474,10 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
             r["draws"] = draws[k]
         if n_draws > 1:  # judged by the mean over each candidate's draws
             winner = best_judged([{by: float(np.mean([r[by]] + r["draws"]))} for r in race], by)
-        if margin > 0:  # a clearly less mixing map overrules the race's criterion
-            least = best_judged(race, "mixing")
-            if race[least]["mixing"] < race[winner]["mixing"] - margin:
-                winner = least
+        if margin > 0:  # a clearly less mixing swap of the pick's map overrules the race's criterion
+            for r in race:
+                r["apart"] = maps_apart(source, target, race[winner]["result"].p2p, r["result"].p2p)
+            winner = mixing_overrule(race, winner, margin=margin, apart=s.align_race_mixing_apart)
         out = race[winner]["result"]
         # the race's own cost is the losers' runs and polish and the judging; the winner's are its map's
         out.timings = {**out.timings, "align_race": time.perf_counter() - t0 - sum(out.timings.values())}
