@@ -440,7 +440,7 @@ def test_only_a_clearly_less_mixing_swap_overrules_the_race(small_creature):
     def race(**mixing):
         return [{"mixing": m, "apart": maps_apart(src, src, maps["pick"], maps[name])} for name, m in mixing.items()]
 
-    def kept(runs, margin=0.01, apart=0.11):
+    def kept(runs, margin=0.01, apart=0.15):
         return mixing_overrule(runs, 0, margin=margin, apart=apart)
 
     assert kept(race(pick=0.80, near=0.70, swap=0.85)) == 0  # the less mixing map is the pick's neighbour
@@ -467,7 +467,7 @@ def test_the_fast_race_can_judge_by_mixing(small_creature):
     assert [r["polish_runs"] for r in cov.align_race] == [r["polish_runs"] for r in out.align_race]
     assert all("mixing" not in r for r in cov.align_race)
     # with a margin, coverage picks and a clearly less mixing map far enough from its map overrules it
-    for margin, apart in ((0.01, 0.0), (0.01, 0.11), (0.01, 1e9), (2.0, 0.0)):
+    for margin, apart in ((0.01, 0.0), (0.01, 0.15), (0.01, 1e9), (2.0, 0.0)):
         both = match(src, tgt, "ini-zoomout-resolvent", MatchSettings(
             align="auto", k_final=50, align_race_k=40, align_race_mixing_margin=margin, align_race_mixing_apart=apart))
         assert [r["mixing"] for r in both.align_race] == pytest.approx(values)

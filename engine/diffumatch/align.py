@@ -287,8 +287,8 @@ def maps_apart(source: PreparedShape, target: PreparedShape, p2p_a: np.ndarray, 
     the target-area-weighted mean straight-line distance between their images on the source,
     over the square root of the source's area. A person's front/back swap of a map is about
     0.2-0.5 away from it; two maps from candidate rotations a few tens of degrees apart that
-    both land the right way round are under about 0.1 (docs/BENCHMARKS.md, "Judging the race
-    by how much a refined map mixes frequencies")."""
+    both land the right way round are nearer, about 0.1 (docs/BENCHMARKS.md, "Only a swap may
+    overrule the race")."""
     gap = np.linalg.norm(source.verts[p2p_a] - source.verts[p2p_b], axis=1)
     w = target.mass / max(float(target.mass.sum()), 1e-30)
     return float((w * gap).sum() / np.sqrt(max(source.area, 1e-30)))
@@ -332,8 +332,8 @@ def mixing_overrule(race: list, winner: int, *, margin: float, apart: float) -> 
     ``apart`` from the pick, the least mixing one replaces the pick if it mixes less by more
     than ``margin``. A person's front/back swap of the right map covers as much of the source,
     but its map refined to the final size mixes more; two maps of the right way round, a few
-    tens of degrees apart, differ in mixing by as much with no swap to tell (FAUST_r 081 -> 098:
-    0.7965 for a map 52.8 degrees off, 0.8174 for the right one, 0.096 apart)."""
+    tens of degrees apart, differ in mixing by as much with no swap to tell (FAUST_r 081 -> 098,
+    learned mask: 0.7965 for a map 52.8 degrees off, 0.8174 for the right one, 0.096 apart)."""
     far = [k for k, r in enumerate(race) if r["apart"] >= apart]
     if not far:
         return winner

@@ -67,8 +67,8 @@ class MatchSettings:
     # the maps of networks of this many - 1 further seeds from its polished rotation (_race_fast)
     align_race_mixing_margin: float = 0.0  # fast modes, > 0: the race's pick gives way to a candidate whose map,
     # refined to k_final, mixes frequencies less by more than this (align.map_frequency_mixing); 0: off
-    align_race_mixing_apart: float = 0.11  # ... and only a candidate whose map is at least this far from the pick's
-    # (align.maps_apart): a swap is 0.19-0.45 away, a tilted map of the right way round under 0.1 (FAUST_r 081 -> 098)
+    align_race_mixing_apart: float = 0.15  # ... and only a candidate whose map is at least this far from the pick's
+    # (align.maps_apart): a swap is 0.19-0.46 away, FAUST_r 081 -> 098's tilted maps 0.096 (learned) and 0.113 (resolvent)
     align_race_mask: str = ""      # fast modes: the mask of the race's and polish's maps ("": the method's own);
     # the winning rotation then gets the method's own map (_race_fast)
     align_polish: int = 3          # fast modes: rigid refits of each race candidate through its own map (0: off);
@@ -420,7 +420,8 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
     less by more than the margin. A person's front/back swap covers as much of the source as
     the right map, but its refined map mixes more; between two maps of the right way round,
     a few tens of degrees apart, mixing tells nothing that coverage does not
-    (docs/BENCHMARKS.md, "Judging the race by how much a refined map mixes frequencies").
+    (docs/BENCHMARKS.md, "Judging the race by how much a refined map mixes frequencies",
+    "Only a swap may overrule the race").
     """
     from .align import POLISH_CRITERIA, best_judged, map_judge, maps_apart, mixing_overrule, race_runners_up
 
