@@ -323,8 +323,9 @@ def build_parser() -> argparse.ArgumentParser:
                              "refined to the final size, mixes frequencies less by more than M (default %g: off)"
                              % MatchSettings.align_race_mixing_margin)
         sp.add_argument("--align-race-mixing-apart", type=float, default=None, metavar="D",
-                        help="... only a candidate whose map is at least D from the pick's (mean distance between "
-                             "their images over the root of the source's area; default %g)"
+                        help="fast modes with a mixing margin: only a candidate whose map is at least D from the "
+                             "pick's may overrule it (the mean distance between their images over the root of the "
+                             "source's area; default %g)"
                              % MatchSettings.align_race_mixing_apart)
         sp.add_argument("--no-mirror-check", action="store_true",
                         help="keep a mirrored (orientation-reversing) map as the method returns it")

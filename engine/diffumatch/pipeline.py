@@ -67,8 +67,8 @@ class MatchSettings:
     # the maps of networks of this many - 1 further seeds from its polished rotation (_race_fast)
     align_race_mixing_margin: float = 0.0  # fast modes, > 0: the race's pick gives way to a candidate whose map,
     # refined to k_final, mixes frequencies less by more than this (align.map_frequency_mixing); 0: off
-    align_race_mixing_apart: float = 0.15  # ... and only a candidate whose map is at least this far from the pick's
-    # (align.maps_apart): a swap is 0.19-0.46 away, FAUST_r 081 -> 098's tilted maps 0.096 (learned) and 0.113 (resolvent)
+    align_race_mixing_apart: float = 0.15  # with the margin: only a map at least this far from the pick's may overrule
+    # it (align.maps_apart): a swap is 0.19-0.46 away, FAUST_r 081 -> 098's tilted maps 0.096 (learned), 0.113 (resolvent)
     align_race_mask: str = ""      # fast modes: the mask of the race's and polish's maps ("": the method's own);
     # the winning rotation then gets the method's own map (_race_fast)
     align_polish: int = 3          # fast modes: rigid refits of each race candidate through its own map (0: off);
