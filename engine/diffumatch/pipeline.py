@@ -68,7 +68,7 @@ class MatchSettings:
     align_race_mixing_margin: float = 0.0  # fast modes, > 0: the race's pick gives way to a candidate whose map,
     # refined to k_final, mixes frequencies less by more than this (align.map_frequency_mixing); 0: off
     align_race_mixing_apart: float = 0.15  # with the margin: only a map at least this far from the pick's may overrule
-    # it (align.maps_apart): a swap is 0.19-0.46 away, FAUST_r 081 -> 098's tilted maps 0.096 (learned), 0.113 (resolvent)
+    # it (align.maps_apart): a swap is 0.19-0.59 away, FAUST_r 081 -> 098's tilted maps 0.096 (learned), 0.113 (resolvent)
     align_race_mask: str = ""      # fast modes: the mask of the race's and polish's maps ("": the method's own);
     # the winning rotation then gets the method's own map (_race_fast)
     align_polish: int = 3          # fast modes: rigid refits of each race candidate through its own map (0: off);
