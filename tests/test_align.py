@@ -406,6 +406,9 @@ def test_mixing_tells_an_isometry_from_a_swap_and_a_scramble(small_creature):
     assert values[0] < 1e-3 and values[1] < 1e-3
     assert 0.5 < values[2] < values[3]
     assert map_frequency_mixing(src, tgt, swapped, 30, 500) == pytest.approx(values[2])  # sizes clamp to the bases
+    # a coarser ZoomOut tells them apart as well (measured: 0, 0.769 with steps of 15)
+    coarse = [map_frequency_mixing(src, tgt, m, 30, 60, 15) for m in (ident, swapped)]
+    assert coarse[0] < 1e-3 and coarse[1] > 0.5
 
 
 def test_maps_apart_tells_a_swap_from_a_neighbouring_map(small_creature):

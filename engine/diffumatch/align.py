@@ -252,12 +252,12 @@ def map_rigidity(source: PreparedShape, target: PreparedShape, p2p: np.ndarray, 
 
 
 def map_frequency_mixing(source: PreparedShape, target: PreparedShape, p2p: np.ndarray, k_start: int,
-                         k_end: int, *, n_samples: int = 2000, band: float = 0.03) -> float:
+                         k_end: int, step: int = 5, *, n_samples: int = 2000, band: float = 0.03) -> float:
     """How much the target -> source map ``p2p`` (n_T,) mixes frequencies once refined.
 
-    The map's (k_start, k_start) functional map is refined by ZoomOut to ``k_end`` (its
-    intermediate point maps on ``n_samples`` target samples, as ``MatchSettings.zoomout_samples``
-    does), and the share of that map's energy outside the band where the two shapes'
+    The map's (k_start, k_start) functional map is refined by ZoomOut to ``k_end``, ``step``
+    functions at a time (its intermediate point maps on ``n_samples`` target samples, as
+    ``MatchSettings.zoomout_samples`` does), and the share of that map's energy outside the band where the two shapes'
     eigenvalues agree (``|log lambda_T,i - log lambda_S,j| <= band``, constants left out) is
     returned: an isometry commutes with the Laplacians, so it sends each eigenfunction to ones
     of the same frequency. A person's front/back swap is the right map through the body's
@@ -276,7 +276,7 @@ def map_frequency_mixing(source: PreparedShape, target: PreparedShape, p2p: np.n
     C = fmaps.p2p_to_fmap(torch.as_tensor(p2p), ops_s["evecs"][:, :k_start], ops_t["evecs"][:, :k_start],
                           ops_t["mass"])
     # sampled only where there are more samples than basis functions, as sampled ZoomOut needs
-    zoomout = MatchSettings(zoomout_step=5, zoomout_samples=n_samples if n_samples > k_end else 0)
+    zoomout = MatchSettings(zoomout_step=step, zoomout_samples=n_samples if n_samples > k_end else 0)
     C, _ = refine_map(C, source, target, zoomout, k_end=k_end, final_p2p=False)
     energy = C[1:, 1:] ** 2
     return float(energy[outside].sum() / energy.sum().clamp_min(1e-30))
@@ -297,7 +297,8 @@ def maps_apart(source: PreparedShape, target: PreparedShape, p2p_a: np.ndarray, 
 def map_judge(by: str, source: PreparedShape, target: PreparedShape, p2p: np.ndarray,
               mixing_k: tuple[int, int] | None = None) -> float:
     """One race criterion of a target -> source map that needs no :class:`Alignment`:
-    ``orientation``, ``coverage``, ``rigidity``, or ``mixing`` (with ``mixing_k`` = (k_start, k_end))."""
+    ``orientation``, ``coverage``, ``rigidity``, or ``mixing`` (with ``mixing_k`` = (k_start, k_end) or
+    (k_start, k_end, ZoomOut step), :func:`map_frequency_mixing`'s arguments)."""
     if by == "orientation":
         return orientation_score(source, target, p2p)
     if by == "coverage":

@@ -33,6 +33,8 @@ def _settings(args):
         s.align_fast_race_by = args.align_fast_race_by
     if getattr(args, "align_race_mixing_margin", None) is not None:
         s.align_race_mixing_margin = args.align_race_mixing_margin
+    if getattr(args, "align_race_mixing_step", None) is not None:
+        s.align_race_mixing_step = args.align_race_mixing_step
     if getattr(args, "align_race_mixing_apart", None) is not None:
         s.align_race_mixing_apart = args.align_race_mixing_apart
     if getattr(args, "align_fast_race", None) is not None:
@@ -322,6 +324,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="fast modes with --align auto: the race's pick gives way to a candidate whose map, "
                              "refined to the final size, mixes frequencies less by more than M (default %g: off)"
                              % MatchSettings.align_race_mixing_margin)
+        sp.add_argument("--align-race-mixing-step", type=int, default=None, metavar="N",
+                        help="fast modes with a mixing margin: the ZoomOut step of the judge's refinement "
+                             "(default %d)" % MatchSettings.align_race_mixing_step)
         sp.add_argument("--align-race-mixing-apart", type=float, default=None, metavar="D",
                         help="fast modes with a mixing margin: only a candidate whose map is at least D from the "
                              "pick's may overrule it (the mean distance between their images over the root of the "
