@@ -257,8 +257,8 @@ def map_frequency_mixing(source: PreparedShape, target: PreparedShape, p2p: np.n
 
     The map's (k_start, k_start) functional map is refined by ZoomOut to ``k_end``, ``step``
     functions at a time (its intermediate point maps on ``n_samples`` target samples, as
-    ``MatchSettings.zoomout_samples`` does), and the share of that map's energy outside the band where the two shapes'
-    eigenvalues agree (``|log lambda_T,i - log lambda_S,j| <= band``, constants left out) is
+    ``MatchSettings.zoomout_samples`` does), and the share of that map's energy outside the
+    band where the two shapes' eigenvalues agree (``|log lambda_T,i - log lambda_S,j| <= band``, constants left out) is
     returned: an isometry commutes with the Laplacians, so it sends each eigenfunction to ones
     of the same frequency. A person's front/back swap is the right map through the body's
     two near-reflective symmetries, close to an isometry of the body taken as cylinders and so
@@ -295,7 +295,7 @@ def maps_apart(source: PreparedShape, target: PreparedShape, p2p_a: np.ndarray, 
 
 
 def map_judge(by: str, source: PreparedShape, target: PreparedShape, p2p: np.ndarray,
-              mixing_k: tuple[int, int] | None = None) -> float:
+              mixing_k: tuple | None = None) -> float:
     """One race criterion of a target -> source map that needs no :class:`Alignment`:
     ``orientation``, ``coverage``, ``rigidity``, or ``mixing`` (with ``mixing_k`` = (k_start, k_end) or
     (k_start, k_end, ZoomOut step), :func:`map_frequency_mixing`'s arguments)."""
@@ -313,7 +313,7 @@ def map_judge(by: str, source: PreparedShape, target: PreparedShape, p2p: np.nda
 
 
 def map_judges(alignment: Alignment, source: PreparedShape, target: PreparedShape, p2p: np.ndarray,
-               mixing_k: tuple[int, int] | None = None) -> dict:
+               mixing_k: tuple | None = None) -> dict:
     """Every race criterion of one target -> source map: ``distortion`` (needs
     ``alignment.distortion``), ``orientation``, ``coverage``, ``rigidity``, and with
     ``mixing_k`` = (k_start, k_end) ``mixing`` (:func:`map_frequency_mixing`, a ZoomOut)."""
@@ -343,7 +343,7 @@ def mixing_overrule(race: list, winner: int, *, margin: float, apart: float) -> 
 
 
 def race_runners_up(first, alignment: Alignment, run, source: PreparedShape, target: PreparedShape,
-                    *, by: str, mixing_k: tuple[int, int] | None = None) -> tuple[int, list]:
+                    *, by: str, mixing_k: tuple | None = None) -> tuple[int, list]:
     """Run the full method from each of ``alignment.runners_up`` and judge the final maps.
 
     ``by`` is one of :data:`RACE_CRITERIA` (``MatchSettings.align_race_by`` holds the default).

@@ -68,8 +68,8 @@ class MatchSettings:
     align_race_mixing_margin: float = 0.0  # fast modes, > 0: the race's pick gives way to a candidate whose map,
     # refined to k_final, mixes frequencies less by more than this (align.map_frequency_mixing); 0: off
     align_race_mixing_step: int = 5  # the mixing judge's ZoomOut step (align.map_frequency_mixing)
-    align_race_mixing_apart: float = 0.15  # with the margin: only a map at least this far from the pick's may overrule
-    # it (align.maps_apart): a swap is 0.19-0.59 away, FAUST_r 081 -> 098's tilted maps 0.096 (learned), 0.113 (resolvent)
+    align_race_mixing_apart: float = 0.15  # with the margin: only a map this far from the pick's may overrule it
+    # (align.maps_apart): a swap is 0.19-0.59 away, FAUST_r 081 -> 098's tilted maps 0.096 (learned), 0.113 (resolvent)
     align_race_mask: str = ""      # fast modes: the mask of the race's and polish's maps ("": the method's own);
     # the winning rotation then gets the method's own map (_race_fast)
     align_polish: int = 3          # fast modes: rigid refits of each race candidate through its own map (0: off);
@@ -442,7 +442,8 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
     draw_targets, draws = {}, {}  # seed offset -> the target's coefficients; candidate -> its draws' judge values
 
     by = s.align_fast_race_by
-    mixing_k = (race_settings.k_final, s.k_final, s.align_race_mixing_step)  # race maps, judged refined to the final size
+    # the race's maps, judged refined to the final size
+    mixing_k = (race_settings.k_final, s.k_final, s.align_race_mixing_step)
     keep_by = by if by in POLISH_CRITERIA else "coverage"  # the polish compares one candidate's refits
 
     def judge(p2p):
