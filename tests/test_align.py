@@ -411,18 +411,22 @@ def test_mixing_tells_an_isometry_from_a_swap_and_a_scramble(small_creature):
     assert coarse[0] < 1e-3 and coarse[1] > 0.5
 
 
-def test_maps_apart_tells_a_swap_from_a_neighbouring_map(small_creature):
+def _identity_neighbour_and_swap_maps(shape):
+    """Three maps of ``shape`` onto itself: the identity, each vertex to a neighbour, and head <-> tail."""
     from scipy.spatial import cKDTree
 
+    tree = cKDTree(shape.verts)
+    return (np.arange(shape.n_verts), tree.query(shape.verts, 4)[1][:, 1],
+            tree.query(shape.verts * np.array([-1.0, -1.0, 1.0]))[1])
+
+
+def test_maps_apart_tells_a_swap_from_a_neighbouring_map(small_creature):
     from diffumatch.align import maps_apart
 
     v, f = _elongated(small_creature)
     src = prepare_shape(v, f, k=20)
     tgt = prepare_shape(v * 1.7, f, k=20)  # its own scale: the distance is measured on the source
-    ident = np.arange(len(v))
-    tree = cKDTree(src.verts)
-    near = tree.query(src.verts, 4)[1][:, 1]  # each vertex to a neighbour
-    swapped = tree.query(src.verts * np.array([-1.0, -1.0, 1.0]))[1]  # head <-> tail
+    ident, near, swapped = _identity_neighbour_and_swap_maps(src)
     assert maps_apart(src, tgt, ident, ident) == 0.0
     assert maps_apart(src, tgt, ident, swapped) == pytest.approx(maps_apart(src, tgt, swapped, ident))
     # a neighbour is a few edges away, a head/tail swap most of the body (measured: 0.035, 0.50)
@@ -430,15 +434,11 @@ def test_maps_apart_tells_a_swap_from_a_neighbouring_map(small_creature):
 
 
 def test_only_a_clearly_less_mixing_swap_overrules_the_race(small_creature):
-    from scipy.spatial import cKDTree
-
     from diffumatch.align import maps_apart, mixing_overrule
 
     v, f = _elongated(small_creature)
     src = prepare_shape(v, f, k=20)
-    tree = cKDTree(src.verts)
-    maps = {"pick": np.arange(len(v)), "near": tree.query(src.verts, 4)[1][:, 1],
-            "swap": tree.query(src.verts * np.array([-1.0, -1.0, 1.0]))[1]}
+    maps = dict(zip(("pick", "near", "swap"), _identity_neighbour_and_swap_maps(src)))
 
     def race(**mixing):
         return [{"mixing": m, "apart": maps_apart(src, src, maps["pick"], maps[name])} for name, m in mixing.items()]
@@ -454,7 +454,7 @@ def test_only_a_clearly_less_mixing_swap_overrules_the_race(small_creature):
 
 
 def test_the_fast_race_can_judge_by_mixing(small_creature):
-    from diffumatch.align import map_frequency_mixing, maps_apart
+    from diffumatch.align import map_frequency_mixing, maps_apart, mixing_overrule
     from diffumatch.pipeline import MatchSettings, match
 
     src, tgt, R = _rotated_elongated_pair(small_creature)
@@ -477,9 +477,8 @@ def test_the_fast_race_can_judge_by_mixing(small_creature):
         by_cov = int(np.argmax([r["coverage"] for r in both.align_race]))
         assert [r["apart"] for r in both.align_race] == pytest.approx(
             [maps_apart(src, tgt, both.align_race[by_cov]["p2p"], r["p2p"]) for r in both.align_race])
-        far = [k for k, r in enumerate(both.align_race) if r["apart"] >= apart]
-        least = min(far, key=lambda k: values[k], default=by_cov)  # the pipeline applies align.mixing_overrule
-        assert both.align_race_winner == (least if values[least] < values[by_cov] - margin else by_cov)
+        # the pipeline applies the rule that test_only_a_clearly_less_mixing_swap_overrules_the_race checks
+        assert both.align_race_winner == mixing_overrule(both.align_race, by_cov, margin=margin, apart=apart)
         if apart > 1e8 or margin > 1.0:  # no candidate can overrule: coverage's map
             assert both.align_race_winner == cov.align_race_winner and np.array_equal(both.p2p, cov.p2p)
 

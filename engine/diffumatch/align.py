@@ -258,8 +258,8 @@ def map_frequency_mixing(source: PreparedShape, target: PreparedShape, p2p: np.n
     The map's (k_start, k_start) functional map is refined by ZoomOut to ``k_end``, ``step``
     functions at a time (its intermediate point maps on ``n_samples`` target samples, as
     ``MatchSettings.zoomout_samples`` does), and the share of that map's energy outside the
-    band where the two shapes' eigenvalues agree (``|log lambda_T,i - log lambda_S,j| <= band``, constants left out) is
-    returned: an isometry commutes with the Laplacians, so it sends each eigenfunction to ones
+    band where the two shapes' eigenvalues agree (``|log lambda_T,i - log lambda_S,j| <= band``,
+    constants left out) is returned: an isometry commutes with the Laplacians, so it sends each eigenfunction to ones
     of the same frequency. A person's front/back swap is the right map through the body's
     two near-reflective symmetries, close to an isometry of the body taken as cylinders and so
     as proper, covering and undistorted as the right map at the race's size; it is no
@@ -316,7 +316,7 @@ def map_judges(alignment: Alignment, source: PreparedShape, target: PreparedShap
                mixing_k: tuple | None = None) -> dict:
     """Every race criterion of one target -> source map: ``distortion`` (needs
     ``alignment.distortion``), ``orientation``, ``coverage``, ``rigidity``, and with
-    ``mixing_k`` = (k_start, k_end) ``mixing`` (:func:`map_frequency_mixing`, a ZoomOut)."""
+    ``mixing_k`` (as :func:`map_judge` takes it) ``mixing`` (:func:`map_frequency_mixing`, a ZoomOut)."""
     names = ("orientation", "coverage", "rigidity") + (("mixing",) if mixing_k is not None else ())
     return {"distortion": alignment.distortion(p2p), **{c: map_judge(c, source, target, p2p, mixing_k) for c in names}}
 
@@ -409,7 +409,7 @@ def polish_rotation(first, rotation: np.ndarray, run, source: PreparedShape, tar
         followed it).
     """
     if keep_by not in POLISH_CRITERIA:
-        raise ValueError(f"polish criterion must be 'coverage' or 'rigidity', not '{keep_by}'")
+        raise ValueError(f"polish criterion must be one of {', '.join(POLISH_CRITERIA)}, not '{keep_by}'")
 
     def judged(R, result):
         return {"rotation": R, "result": result, "coverage": map_coverage(source, result.p2p),
