@@ -342,6 +342,75 @@ def mixing_overrule(race: list, winner: int, *, margin: float, apart: float) -> 
     return least if race[least]["mixing"] < race[winner]["mixing"] - margin else winner
 
 
+def self_turns(shape: PreparedShape) -> list:
+    """The shape's self-maps through a 180-degree turn about each principal axis: 3 of
+    (H (3, 3) the turn, (n,) self-map), vertex i going to the vertex nearest to where the turn
+    (about the area centroid) takes it. On a figure, the turn about its height axis is its
+    front/back swap; on a quadruped standing, the turn about the vertical is its head/tail
+    swap. Memoised in ``shape.memo`` (a benchmark source meets many targets)."""
+    if "self turns" not in shape.memo:
+        from scipy.spatial import cKDTree
+
+        axes = principal_axes(shape)
+        centre = (shape.mass[:, None] * shape.verts).sum(0) / shape.mass.sum()
+        tree, turns = cKDTree(shape.verts), []
+        for k in range(3):
+            H = axes @ np.diag(np.where(np.arange(3) == k, 1.0, -1.0)) @ axes.T  # det +1
+            turns.append((H, tree.query((shape.verts - centre) @ H.T + centre)[1]))
+        shape.memo["self turns"] = turns
+    return shape.memo["self turns"]
+
+
+def refined_self_turn(shape: PreparedShape, axis: int, settings, k_end: int) -> np.ndarray:
+    """(n,) the self-turn about principal axis ``axis`` (:func:`self_turns`) refined as a
+    self-map by ZoomOut from ``settings.k_init`` to ``k_end`` (``settings``' step and
+    sampling): the nearest vertices to the turned ones are a rough map where a pose is not
+    symmetric. Memoised in ``shape.memo``."""
+    key = ("refined self turn", axis, settings.k_init, k_end, settings.zoomout_step, settings.zoomout_samples)
+    if key not in shape.memo:
+        shape.memo[key] = _refined_from_p2p(shape, shape, self_turns(shape)[axis][1], settings, k_end)[2]
+    return shape.memo[key]
+
+
+def _refined_from_p2p(source: PreparedShape, target: PreparedShape, p2p: np.ndarray, settings, k_end: int):
+    """(C0 (k_init, k_init), C (k_end, k_end) tensors, p2p (n_T,)): the point map ``p2p``
+    (n_T,) taken to a (k_init, k_init) functional map C0 and refined by ZoomOut to ``k_end``."""
+    dev, k0 = settings.device, settings.k_init
+    ops_s, ops_t = source.torch_ops(dev), target.torch_ops(dev)
+    C0 = fmaps.p2p_to_fmap(torch.as_tensor(p2p, device=dev), ops_s["evecs"][:, :k0], ops_t["evecs"][:, :k0],
+                           ops_t["mass"])
+    C, new = refine_map(C0, source, target, settings, k_end=k_end)
+    return C0, C, new.cpu().numpy().astype(np.int64)
+
+
+def turned_partner(source: PreparedShape, target: PreparedShape, p2p: np.ndarray, settings, k_end: int,
+                   should_cancel=None) -> dict:
+    """The map's turned partner: the target -> source map ``p2p`` (n_T,) followed by the one
+    of the source's three 180-degree self-turns (:func:`self_turns`) that leaves the
+    composition covering the most of the source (:func:`map_coverage`), that turn refined
+    (:func:`refined_self_turn`), and the composition refined by ZoomOut from
+    ``settings.k_init`` to ``k_end``. A
+    person's front/back swap of the right map, turned about the height axis, is the right map
+    again; and where the right rotation's own map is rough (a large pose change), the turned
+    swap is often the cleaner right map: rotated FAUST_r 082 -> 093, learned mask, the race
+    kept a swap at 51.9 whose turned partner is at 2.3, while the right candidates' own maps
+    were at 9.0 and 9.2 (docs/BENCHMARKS.md, "The turned partner of the kept map").
+
+    Returns:
+        dict with ``axis`` (the principal axis turned about), ``turn`` (3, 3) the turn of
+        the source, ``fmap_init`` (k_init, k_init) and ``fmap`` (k_end, k_end) tensors, ``p2p``
+        (n_T,) and its ``coverage``.
+    """
+    turns = self_turns(source)
+    # only the best covering composition is refined: a turn about a wrong axis folds the map
+    axis = int(np.argmax([map_coverage(source, sigma[p2p]) for _, sigma in turns]))
+    sigma = refined_self_turn(source, axis, settings, k_end)
+    check_cancel(should_cancel)
+    C0, C, new = _refined_from_p2p(source, target, sigma[p2p], settings, k_end)
+    return {"axis": axis, "turn": turns[axis][0], "fmap_init": C0, "fmap": C, "p2p": new,
+            "coverage": map_coverage(source, new)}
+
+
 def race_runners_up(first, alignment: Alignment, run, source: PreparedShape, target: PreparedShape,
                     *, by: str, mixing_k: tuple | None = None) -> tuple[int, list]:
     """Run the full method from each of ``alignment.runners_up`` and judge the final maps.
@@ -725,12 +794,7 @@ def unmirror(source: PreparedShape, target: PreparedShape, p2p: np.ndarray, sett
         sigma = symmetry_map(source, settings, should_cancel)
     if sigma is None:
         return None
-    dev, k0 = settings.device, settings.k_init
-    ops_s, ops_t = source.torch_ops(dev), target.torch_ops(dev)
-    C0 = fmaps.p2p_to_fmap(torch.as_tensor(sigma[p2p], device=dev), ops_s["evecs"][:, :k0],
-                           ops_t["evecs"][:, :k0], ops_t["mass"])
-    C, new = refine_map(C0, source, target, settings)
-    new = new.cpu().numpy().astype(np.int64)
+    _, C, new = _refined_from_p2p(source, target, sigma[p2p], settings, settings.k_final)
     score = orientation_score(source, target, new)
     if score <= -MIRROR_THRESHOLD:
         return None

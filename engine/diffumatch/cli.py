@@ -37,6 +37,8 @@ def _settings(args):
         s.align_race_mixing_step = args.align_race_mixing_step
     if getattr(args, "align_race_mixing_apart", None) is not None:
         s.align_race_mixing_apart = args.align_race_mixing_apart
+    if getattr(args, "align_turn_margin", None) is not None:
+        s.align_turn_margin = args.align_turn_margin
     if getattr(args, "align_fast_race", None) is not None:
         s.align_fast_race = args.align_fast_race
     if getattr(args, "align_race_draws", None) is not None:
@@ -332,6 +334,11 @@ def build_parser() -> argparse.ArgumentParser:
                              "pick's may overrule it (the mean distance between their images over the root of the "
                              "source's area; default %g)"
                              % MatchSettings.align_race_mixing_apart)
+        sp.add_argument("--align-turn-margin", type=float, default=None, metavar="M",
+                        help="fast modes with --align auto: the kept map gives way to its best covering partner "
+                             "through a 180-degree turn of the source about one of its principal axes if that, "
+                             "refined to the final size, mixes frequencies less by more than M (default %g; 0 "
+                             "turns it off)" % MatchSettings.align_turn_margin)
         sp.add_argument("--no-mirror-check", action="store_true",
                         help="keep a mirrored (orientation-reversing) map as the method returns it")
 

@@ -67,9 +67,12 @@ class MatchSettings:
     # the maps of networks of this many - 1 further seeds from its polished rotation (_race_fast)
     align_race_mixing_margin: float = 0.0  # fast modes, > 0: the race's pick gives way to a candidate whose map,
     # refined to k_final, mixes frequencies less by more than this (align.map_frequency_mixing); 0: off
-    align_race_mixing_step: int = 5  # the mixing judge's ZoomOut step (align.map_frequency_mixing)
+    align_race_mixing_step: int = 10  # the mixing judge's ZoomOut step (align.map_frequency_mixing); 10 kept
+    # all 120 first-40 picks of step 5 at half its cost (docs/BENCHMARKS.md, "Only a swap may overrule the race")
     align_race_mixing_apart: float = 0.15  # with the margin: only a map this far from the pick's may overrule it
     # (align.maps_apart): a swap is 0.19-0.59 away, FAUST_r 081 -> 098's tilted maps 0.096 (learned), 0.113 (resolvent)
+    align_turn_margin: float = 0.01  # fast modes, > 0: the kept map gives way to its best covering 180-degree
+    # turned partner if that, refined to k_final, mixes frequencies less by more than this (_turn_check); 0: off
     align_race_mask: str = ""      # fast modes: the mask of the race's and polish's maps ("": the method's own);
     # the winning rotation then gets the method's own map (_race_fast)
     align_polish: int = 3          # fast modes: rigid refits of each race candidate through its own map (0: off);
@@ -114,6 +117,10 @@ class Correspondence:
             first; see align.polish_rotation) its map ``p2p`` (n_T,; fast modes: refined to the
             race's size), the map's ``coverage``, ``rigidity`` and ``turn_deg``, the turn of the
             refit made from it; align_polish_kept: the index of the run kept.
+        align_turn: fast modes with alignment and ``MatchSettings.align_turn_margin`` > 0 (see
+            :func:`_turn_check`): the kept map's best covering turned partner, its ``axis``,
+            ``p2p`` (n_T,; at the race's size), ``coverage`` and ``mixing``, the kept map's
+            ``kept_mixing``, and whether the partner replaced it (``turned``).
     """
 
     p2p: np.ndarray
@@ -129,6 +136,7 @@ class Correspondence:
     align_race_winner: int = 0
     align_polish: list = field(default_factory=list)
     align_polish_kept: int = 0
+    align_turn: dict = field(default_factory=dict)
 
 
 def shape_coefficients(net, shape: PreparedShape, k: int, device, rotation: np.ndarray | None = None) -> torch.Tensor:
@@ -393,6 +401,39 @@ def _record_race(out: Correspondence, race: list, winner: int) -> None:
     out.align_race_winner = winner
 
 
+def _turn_check(out: Correspondence, source, target, settings: MatchSettings, mixing_k: tuple, margin: float,
+                should_cancel) -> None:
+    """Replace the kept map by its turned partner if that mixes frequencies clearly less.
+
+    The partner is the best covering of the kept map ``out.p2p`` followed by one of the
+    source's 180-degree self-turns (:func:`~diffumatch.align.turned_partner`): a person's
+    front/back swap turned about the height axis is the right map again. A swap and the right
+    map cover the source about as much, but refined from the race's size to the final one
+    the swap mixes frequencies more (:func:`~diffumatch.align.map_frequency_mixing`, with
+    ``mixing_k``). So the partner replaces the kept map, and the source's rotation gains the
+    turn, when it mixes less by more than ``margin``. Unlike a raced runner-up, whose own map
+    from a rotation may be rough, the partner is as clean as the kept map: rotated FAUST_r,
+    first 65 raced pairs at 60, learned mask, 2.51 against 4.78 for the race alone
+    (docs/BENCHMARKS.md, "The turned partner of the kept map"). Records ``out.align_turn``.
+    """
+    from .align import map_frequency_mixing, turned_partner
+
+    t0 = time.perf_counter()
+    partner = turned_partner(source, target, out.p2p, settings, out.fmap.shape[0], should_cancel)
+    kept_mixing = out.align_race[out.align_race_winner].get("mixing") if out.align_race else None
+    if kept_mixing is None:
+        kept_mixing = map_frequency_mixing(source, target, out.p2p, *mixing_k)
+    check_cancel(should_cancel)
+    mixing = map_frequency_mixing(source, target, partner["p2p"], *mixing_k)
+    turned = mixing < kept_mixing - margin
+    out.align_turn = {"axis": partner["axis"], "p2p": partner["p2p"], "coverage": partner["coverage"],
+                      "mixing": mixing, "kept_mixing": kept_mixing, "turned": turned}
+    if turned:
+        out.p2p, out.rotation = partner["p2p"], out.rotation @ partner["turn"]
+        out.fmap, out.fmap_init = partner["fmap"].cpu().numpy(), partner["fmap_init"].cpu().numpy()
+    out.timings["align_turn"] = time.perf_counter() - t0
+
+
 def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignment, race_progress, progress,
                base: float, should_cancel) -> Correspondence:
     """The fast mode from the best of ``alignment.rotation`` and its runners-up
@@ -485,6 +526,8 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
         # the race's own cost is the losers' runs and polish and the judging; the winner's are its map's
         out.timings = {**out.timings, "align_race": time.perf_counter() - t0 - sum(out.timings.values())}
         _record_race(out, race, winner)
+    if s.align_turn_margin > 0:
+        _turn_check(out, source, target, race_settings, mixing_k, s.align_turn_margin, should_cancel)
     if race_kind != kind:
         # the race only chose the rotation: the method's own map from there, whole; the
         # winner's race map becomes part of the race's cost

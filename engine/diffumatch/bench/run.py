@@ -219,6 +219,11 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
                                          "error_x100": error_x100(r["p2p"])}
                                         for r in corr.align_polish],
                        "align_polish_kept": corr.align_polish_kept} if corr.align_polish else {}),
+                   # the kept map's turned partner (fast modes: at the race's size, before the final ZoomOut)
+                   **({"align_turn": {"axis": corr.align_turn["axis"], "turned": corr.align_turn["turned"],
+                                      **{key: round(corr.align_turn[key], 4)
+                                         for key in ("coverage", "mixing", "kept_mixing")},
+                                      "error_x100": error_x100(corr.align_turn["p2p"])}} if corr.align_turn else {}),
                    **probe,
                    "timings": {k: round(v, 4) for k, v in corr.timings.items()},
                    "pck": pck_curve(errs, PCK_THRESHOLDS).round(4).tolist()}
@@ -270,6 +275,10 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
         if not fast:  # the full mode's first polish run is its unpolished final map
             summary["mean_error_before_polish_x100"] = float(np.mean(
                 [r["align_polish"][0]["error_x100"] if "align_polish" in r else r["error_x100"] for r in records]))
+    turn_checked = [r for r in records if "align_turn" in r]
+    if turn_checked:  # pairs whose kept map was checked against its turned partner, and how often it gave way
+        summary["align_turn_checked_pairs"] = len(turn_checked)
+        summary["align_turned_pairs"] = int(sum(r["align_turn"]["turned"] for r in turn_checked))
     if snap_keys:
         summary["snapshot_mean_error_x100"] = {k: float(np.mean([r["snapshots"][k] for r in records
                                                                  if k in r.get("snapshots", {})])) for k in snap_keys}
