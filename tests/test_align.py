@@ -464,7 +464,7 @@ def test_the_fast_race_can_judge_by_mixing(small_creature):
     # each raced map is judged refined from the race's size to the final one; the least mixing wins
     values = [r["mixing"] for r in out.align_race]
     assert out.align_race_winner == int(np.argmin(values))
-    assert values[0] == pytest.approx(map_frequency_mixing(src, tgt, out.align_race[0]["p2p"], 40, 50))
+    assert values[0] == pytest.approx(map_frequency_mixing(src, tgt, out.align_race[0]["p2p"], 40, 50, 10))
     # the polish still keeps each candidate's refit by coverage
     cov = match(src, tgt, "ini-zoomout-resolvent", MatchSettings(align="auto", k_final=50, align_race_k=40))
     assert [r["polish_runs"] for r in cov.align_race] == [r["polish_runs"] for r in out.align_race]
@@ -481,6 +481,67 @@ def test_the_fast_race_can_judge_by_mixing(small_creature):
         assert both.align_race_winner == mixing_overrule(both.align_race, by_cov, margin=margin, apart=apart)
         if apart > 1e8 or margin > 1.0:  # no candidate can overrule: coverage's map
             assert both.align_race_winner == cov.align_race_winner and np.array_equal(both.p2p, cov.p2p)
+
+
+def test_self_turns_are_the_half_turns_about_the_principal_axes():
+    from diffumatch.align import principal_axes, refined_self_turn, self_turns
+    from diffumatch.demo import icosphere
+    from diffumatch.pipeline import MatchSettings
+
+    d, f = icosphere(3)
+    shape = prepare_shape(d * np.array([2.0, 1.0, 0.7]), f, k=40)  # an ellipsoid: each half-turn maps it onto itself
+    axes = principal_axes(shape)
+    for k, (H, sigma) in enumerate(self_turns(shape)):
+        assert np.allclose(H @ H, np.eye(3), atol=1e-9) and np.linalg.det(H) == pytest.approx(1.0)
+        assert np.allclose(H @ axes[:, k], axes[:, k])  # the turn's axis stays, the others flip
+        assert np.allclose(shape.verts[sigma], shape.verts @ H.T, atol=1e-6)  # the icosphere is symmetric
+        # refined as a self-map by ZoomOut, the turn stays the turn on most of the shape
+        refined = refined_self_turn(shape, k, MatchSettings(), 30)
+        assert np.linalg.norm(shape.verts[refined] - shape.verts[sigma], axis=1).mean() < 0.05
+    assert self_turns(shape) is self_turns(shape)  # memoised
+
+
+def test_the_turned_partner_of_a_swapped_map_is_the_right_map(small_creature):
+    from diffumatch.align import maps_apart, self_turns, turned_partner
+    from diffumatch.pipeline import MatchSettings
+
+    v, f = _elongated(small_creature)
+    src, tgt = prepare_shape(v, f, k=40), prepare_shape(v, f, k=40)  # vertex i <-> vertex i is right
+    right = np.arange(src.n_verts)
+    settings = MatchSettings()
+    for axis, (H, swap) in enumerate(self_turns(src)):
+        partner = turned_partner(src, tgt, swap, settings, 40)
+        assert partner["axis"] == axis and np.array_equal(partner["turn"], H)  # the turn that undoes the swap
+        assert maps_apart(src, tgt, partner["p2p"], right) < 0.05 < 0.2 < maps_apart(src, tgt, swap, right)
+        assert partner["fmap"].shape == (40, 40) and partner["fmap_init"].shape == (30, 30)
+    # the right map's partner is a swap, which covers less of the source
+    assert turned_partner(src, tgt, right, settings, 40)["coverage"] < 0.9
+
+
+def test_the_turn_check_keeps_a_right_map_and_takes_a_clearly_less_mixing_partner(small_creature):
+    from diffumatch.align import map_frequency_mixing, maps_apart
+    from diffumatch.pipeline import Correspondence, MatchSettings, _turn_check, match
+
+    src, tgt, R = _rotated_elongated_pair(small_creature)
+    settings = MatchSettings(align="auto", k_final=50, align_race_k=40)
+    out = match(src, tgt, "ini-zoomout-resolvent", settings)
+    turn = out.align_turn
+    assert _angle_deg(out.rotation, R) < 3.0 and not turn["turned"]  # the right map mixes least
+    assert turn["mixing"] > turn["kept_mixing"] + settings.align_turn_margin
+    race_map = out.align_race[out.align_race_winner]["p2p"]
+    assert turn["kept_mixing"] == pytest.approx(map_frequency_mixing(src, tgt, race_map, 40, 50, 10))
+    assert maps_apart(src, tgt, turn["p2p"], race_map) > 0.2  # the partner is a swap
+    assert "align_turn" in out.timings
+    off = match(src, tgt, "ini-zoomout-resolvent", MatchSettings(align="auto", k_final=50, align_race_k=40,
+                                                                 align_turn_margin=0.0))
+    assert off.align_turn == {} and np.array_equal(off.p2p, out.p2p)
+    # a margin below zero makes any partner win: the map, its fmaps and the rotation become the partner's
+    kept = Correspondence(race_map, np.zeros((40, 40), np.float32), np.zeros((30, 30), np.float32), "x",
+                          rotation=out.rotation)
+    _turn_check(kept, src, tgt, MatchSettings(k_final=40), (40, 50, 10), -1.0, None)
+    assert kept.align_turn["turned"] and np.array_equal(kept.p2p, kept.align_turn["p2p"])
+    assert kept.fmap.shape == (40, 40) and np.abs(kept.fmap).sum() > 0 and kept.fmap_init.shape == (30, 30)
+    assert _angle_deg(kept.rotation, out.rotation) == pytest.approx(180.0, abs=1e-3)
 
 
 def test_polish_can_keep_the_most_rigid_run(small_creature):

@@ -29,6 +29,13 @@ the source such that ``R @ x_source`` is expressed in the target's frame:
    a large pose change tilted, a real map is right on more of the body, and a tilted right
    candidate's rough map would lose the race to a clean front/back swap.
 
+5. after the race, the fast modes check the kept map against its turned partner
+   (:func:`turned_partner`): the map followed by the source's 180-degree self-turn about a
+   principal axis (:func:`self_turns`), which makes a person's front/back swap the right map
+   again. Coverage cannot tell the two apart, and a right candidate's own map can be rougher
+   than the swap; the partner replaces the kept map if, refined to the final size, it mixes
+   frequencies clearly less (:func:`map_frequency_mixing`, ``MatchSettings.align_turn_margin``).
+
 The properness residual ``||C_raw - C_proper||^2 / ||C_raw||^2`` scored the candidates
 before; on articulated pairs it stays near 1 for every candidate and picked a wrong one
 on 19 of the first 40 SCAPE_a pairs (docs/BENCHMARKS.md, alignment table).

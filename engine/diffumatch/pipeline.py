@@ -463,7 +463,9 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
     the right map, but its refined map mixes more; between two maps of the right way round,
     a few tens of degrees apart, mixing tells nothing that coverage does not
     (docs/BENCHMARKS.md, "Judging the race by how much a refined map mixes frequencies",
-    "Only a swap may overrule the race").
+    "Only a swap may overrule the race"). Last, with ``settings.align_turn_margin`` > 0, the
+    kept map may give way to its turned partner (:func:`_turn_check`); the result is then that
+    partner's map refined on to ``k_final``, not a map :func:`ini_zoomout` gives from a rotation.
     """
     from .align import POLISH_CRITERIA, best_judged, map_judge, maps_apart, mixing_overrule, race_runners_up
 
