@@ -32,6 +32,8 @@ def orientation_notes(final: dict) -> list:
         notes.append(f"source turned {final['rotation_deg']:.0f} deg")
     if final.get("align_race_changed"):
         notes.append("runner-up orientation won")
+    if final.get("align_turned"):
+        notes.append("front/back swap turned back")
     if final.get("mirror_fixed"):
         notes.append("mirrored map corrected")
     elif final.get("mirrored"):

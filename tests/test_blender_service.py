@@ -84,6 +84,7 @@ def test_service_writes_results_and_progress(tmp_path):
     assert fractions == sorted(fractions) and fractions[-1] == 1.0
     assert lines[-1]["stage"] == "done" and lines[-1]["method"] == "spatial-nearest"
     assert lines[-1]["rotation_deg"] == 0.0 and lines[-1]["mirror_fixed"] is False and "mirrored" in lines[-1]
+    assert lines[-1]["align_turned"] is False  # no alignment, no turn check
     res = np.load(tmp_path / "result.npz", allow_pickle=False)
     n_t, n_l = len(tgt["verts"]), len(tgt["corner_verts"])
     assert res["p2p"].shape == (n_t,) and res["p2p"].max() < len(src["verts"])

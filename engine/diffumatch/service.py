@@ -294,6 +294,8 @@ def run_job(job: dict, progress: Progress) -> dict:
             "mirror_fixed": bool(corr.mirror_fixed),
             # a runner-up orientation raced the first and won (align.race_runners_up; full and fast modes)
             "align_race_changed": corr.align_race_winner != 0,
+            # the kept map gave way to its turned partner (fast modes; align.turned_partner)
+            "align_turned": bool(corr.align_turn.get("turned", False)),
             "mirrored": bool(np.isfinite(corr.orientation) and corr.orientation < MIRROR_THRESHOLD),
             "timings": {k: round(float(v), 3) for k, v in lm.timings.items()},
             "outputs": sorted(k for k in results if k != "method")}
