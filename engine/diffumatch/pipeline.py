@@ -72,7 +72,8 @@ class MatchSettings:
     align_race_mixing_apart: float = 0.15  # with the margin: only a map this far from the pick's may overrule it
     # (align.maps_apart): a swap is 0.19-0.59 away, FAUST_r 081 -> 098's tilted maps 0.096 (learned), 0.113 (resolvent)
     align_turn_margin: float = 0.01  # fast modes, > 0: the kept map gives way to its best covering 180-degree
-    # turned partner if that, refined to k_final, mixes frequencies less by more than this (_turn_check); 0: off
+    # turned partner if that, refined to k_final, mixes frequencies less by more than this (_turn_check); 0: off;
+    # rotated, learned mask: FAUST_r 3.06 against 4.53 (190), SCAPE_a 8.50 against 9.90 (40)
     align_race_mask: str = ""      # fast modes: the mask of the race's and polish's maps ("": the method's own);
     # the winning rotation then gets the method's own map (_race_fast)
     align_polish: int = 3          # fast modes: rigid refits of each race candidate through its own map (0: off);
@@ -413,8 +414,9 @@ def _turn_check(out: Correspondence, source, target, settings: MatchSettings, mi
     ``mixing_k``). So the partner replaces the kept map, and the source's rotation gains the
     turn, when it mixes less by more than ``margin``. Unlike a raced runner-up, whose own map
     from a rotation may be rough, the partner is as clean as the kept map: rotated FAUST_r,
-    first 65 raced pairs at 60, learned mask, 2.51 against 4.78 for the race alone
-    (docs/BENCHMARKS.md, "The turned partner of the kept map"). Records ``out.align_turn``.
+    all 190 pairs, learned mask, 3.06 against 4.53 without the check; on SCAPE_a it also
+    turns a right map into a swap whose refined map mixes less (docs/BENCHMARKS.md, "The
+    turned partner of the kept map"). Records ``out.align_turn``.
     """
     from .align import map_frequency_mixing, turned_partner
 
