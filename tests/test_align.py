@@ -523,10 +523,11 @@ def test_the_turn_check_keeps_a_right_map_and_takes_a_clearly_less_mixing_partne
     from diffumatch.pipeline import Correspondence, MatchSettings, _turn_check, match
 
     src, tgt, R = _rotated_elongated_pair(small_creature)
-    settings = MatchSettings(align="auto", k_final=50, align_race_k=40)
+    settings = MatchSettings(align="auto", k_final=50, align_race_k=40, align_turn_coverage_gap=1.0)
     out = match(src, tgt, "ini-zoomout-resolvent", settings)
     turn = out.align_turn
     assert _angle_deg(out.rotation, R) < 3.0 and not turn["turned"]  # the right map mixes least
+    assert turn["kept_coverage"] == out.align_race[out.align_race_winner]["coverage"] > turn["coverage"]
     assert turn["mixing"] > turn["kept_mixing"] + settings.align_turn_margin
     race_map = out.align_race[out.align_race_winner]["p2p"]
     assert turn["kept_mixing"] == pytest.approx(map_frequency_mixing(src, tgt, race_map, 40, 50, 10))
@@ -535,10 +536,15 @@ def test_the_turn_check_keeps_a_right_map_and_takes_a_clearly_less_mixing_partne
     off = match(src, tgt, "ini-zoomout-resolvent", MatchSettings(align="auto", k_final=50, align_race_k=40,
                                                                  align_turn_margin=0.0))
     assert off.align_turn == {} and np.array_equal(off.p2p, out.p2p)
+    # a partner that covers too much less is not judged: no mixing, no turn, the same map
+    unjudged = match(src, tgt, "ini-zoomout-resolvent", MatchSettings(align="auto", k_final=50, align_race_k=40,
+                                                                      align_turn_coverage_gap=-1.0))
+    assert np.isnan(unjudged.align_turn["mixing"]) and not unjudged.align_turn["turned"]
+    assert np.array_equal(unjudged.p2p, out.p2p)
     # a margin below zero makes any partner win: the map, its fmaps and the rotation become the partner's
     kept = Correspondence(race_map, np.zeros((40, 40), np.float32), np.zeros((30, 30), np.float32), "x",
                           rotation=out.rotation)
-    _turn_check(kept, src, tgt, MatchSettings(k_final=40), (40, 50, 10), -1.0, None)
+    _turn_check(kept, src, tgt, MatchSettings(k_final=40), (40, 50, 10), -1.0, 1.0, None)
     assert kept.align_turn["turned"] and np.array_equal(kept.p2p, kept.align_turn["p2p"])
     assert kept.fmap.shape == (40, 40) and np.abs(kept.fmap).sum() > 0 and kept.fmap_init.shape == (30, 30)
     assert _angle_deg(kept.rotation, out.rotation) == pytest.approx(180.0, abs=1e-3)

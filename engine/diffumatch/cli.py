@@ -39,6 +39,8 @@ def _settings(args):
         s.align_race_mixing_apart = args.align_race_mixing_apart
     if getattr(args, "align_turn_margin", None) is not None:
         s.align_turn_margin = args.align_turn_margin
+    if getattr(args, "align_turn_coverage_gap", None) is not None:
+        s.align_turn_coverage_gap = args.align_turn_coverage_gap
     if getattr(args, "align_fast_race", None) is not None:
         s.align_fast_race = args.align_fast_race
     if getattr(args, "align_race_draws", None) is not None:
@@ -339,6 +341,9 @@ def build_parser() -> argparse.ArgumentParser:
                              "through a 180-degree turn of the source about one of its principal axes if that, "
                              "refined to the final size, mixes frequencies less by more than M (default %g; 0 "
                              "turns it off)" % MatchSettings.align_turn_margin)
+        sp.add_argument("--align-turn-coverage-gap", type=float, default=None, metavar="G",
+                        help="with the turn check: judge only a partner that covers at most G less of the source "
+                             "than the kept map (default %g)" % MatchSettings.align_turn_coverage_gap)
         sp.add_argument("--no-mirror-check", action="store_true",
                         help="keep a mirrored (orientation-reversing) map as the method returns it")
 

@@ -74,6 +74,8 @@ class MatchSettings:
     align_turn_margin: float = 0.01  # fast modes, > 0: the kept map gives way to its best covering 180-degree
     # turned partner if that, refined to k_final, mixes frequencies less by more than this (_turn_check); 0: off;
     # rotated, learned mask: FAUST_r 3.06 against 4.53 (190), SCAPE_a 8.50 against 9.90 (40)
+    align_turn_coverage_gap: float = 0.05  # the turn check judges only a partner that covers at most this much
+    # less of the source than the kept map: every partner that won covered within 0.025 (_turn_check)
     align_race_mask: str = ""      # fast modes: the mask of the race's and polish's maps ("": the method's own);
     # the winning rotation then gets the method's own map (_race_fast)
     align_polish: int = 3          # fast modes: rigid refits of each race candidate through its own map (0: off);
@@ -121,7 +123,8 @@ class Correspondence:
         align_turn: fast modes with alignment and ``MatchSettings.align_turn_margin`` > 0 (see
             :func:`_turn_check`): the kept map's best covering turned partner, its ``axis``,
             ``p2p`` (n_T,; at the race's size), ``coverage`` and ``mixing``, the kept map's
-            ``kept_mixing``, and whether the partner replaced it (``turned``).
+            ``kept_coverage`` and ``kept_mixing`` (both mixings NaN when the partner covered too
+            little to be judged), and whether the partner replaced it (``turned``).
     """
 
     p2p: np.ndarray
@@ -403,7 +406,7 @@ def _record_race(out: Correspondence, race: list, winner: int) -> None:
 
 
 def _turn_check(out: Correspondence, source, target, settings: MatchSettings, mixing_k: tuple, margin: float,
-                should_cancel) -> None:
+                coverage_gap: float, should_cancel) -> None:
     """Replace the kept map by its turned partner if that mixes frequencies clearly less.
 
     The partner is the best covering of the kept map ``out.p2p`` followed by one of the
@@ -416,20 +419,25 @@ def _turn_check(out: Correspondence, source, target, settings: MatchSettings, mi
     from a rotation may be rough, the partner is as clean as the kept map: rotated FAUST_r,
     all 190 pairs, learned mask, 3.06 against 4.53 without the check; on SCAPE_a it also
     turns a right map into a swap whose refined map mixes less (docs/BENCHMARKS.md, "The
-    turned partner of the kept map"). Records ``out.align_turn``.
+    turned partner of the kept map"). A partner that covers the source less than the kept map
+    by more than ``coverage_gap`` is not judged by mixing (two ZoomOuts to the final size): the
+    partners that won on the rows covered within 0.025 of the kept map, and more than half the
+    partners on FAUST_r fall further below. Records ``out.align_turn``.
     """
-    from .align import map_frequency_mixing, turned_partner
+    from .align import map_coverage, map_frequency_mixing, turned_partner
 
     t0 = time.perf_counter()
     partner = turned_partner(source, target, out.p2p, settings, out.fmap.shape[0], should_cancel)
-    kept_mixing = out.align_race[out.align_race_winner].get("mixing") if out.align_race else None
-    if kept_mixing is None:
-        kept_mixing = map_frequency_mixing(source, target, out.p2p, *mixing_k)
-    check_cancel(should_cancel)
-    mixing = map_frequency_mixing(source, target, partner["p2p"], *mixing_k)
-    turned = mixing < kept_mixing - margin
+    kept = out.align_race[out.align_race_winner] if out.align_race else {}
+    kept_coverage = kept["coverage"] if "coverage" in kept else map_coverage(source, out.p2p)
+    mixing = kept_mixing = float("nan")
+    if partner["coverage"] >= kept_coverage - coverage_gap:
+        kept_mixing = kept["mixing"] if "mixing" in kept else map_frequency_mixing(source, target, out.p2p, *mixing_k)
+        check_cancel(should_cancel)
+        mixing = map_frequency_mixing(source, target, partner["p2p"], *mixing_k)
+    turned = bool(mixing < kept_mixing - margin)  # False when not judged (NaN)
     out.align_turn = {"axis": partner["axis"], "p2p": partner["p2p"], "coverage": partner["coverage"],
-                      "mixing": mixing, "kept_mixing": kept_mixing, "turned": turned}
+                      "kept_coverage": kept_coverage, "mixing": mixing, "kept_mixing": kept_mixing, "turned": turned}
     if turned:
         out.p2p, out.rotation = partner["p2p"], out.rotation @ partner["turn"]
         out.fmap, out.fmap_init = partner["fmap"].cpu().numpy(), partner["fmap_init"].cpu().numpy()
@@ -531,7 +539,8 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
         out.timings = {**out.timings, "align_race": time.perf_counter() - t0 - sum(out.timings.values())}
         _record_race(out, race, winner)
     if s.align_turn_margin > 0:
-        _turn_check(out, source, target, race_settings, mixing_k, s.align_turn_margin, should_cancel)
+        _turn_check(out, source, target, race_settings, mixing_k, s.align_turn_margin, s.align_turn_coverage_gap,
+                    should_cancel)
     if race_kind != kind:
         # the race only chose the rotation: the method's own map from there, whole; the
         # winner's race map becomes part of the race's cost

@@ -221,8 +221,9 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
                        "align_polish_kept": corr.align_polish_kept} if corr.align_polish else {}),
                    # the kept map's turned partner (fast modes: at the race's size, before the final ZoomOut)
                    **({"align_turn": {"axis": corr.align_turn["axis"], "turned": corr.align_turn["turned"],
-                                      **{key: round(corr.align_turn[key], 4)
-                                         for key in ("coverage", "mixing", "kept_mixing")},
+                                      **{key: round(v, 4) if np.isfinite(v) else None  # None: not judged
+                                         for key in ("coverage", "kept_coverage", "mixing", "kept_mixing")
+                                         for v in [float(corr.align_turn[key])]},
                                       "error_x100": error_x100(corr.align_turn["p2p"])}} if corr.align_turn else {}),
                    **probe,
                    "timings": {k: round(v, 4) for k, v in corr.timings.items()},
