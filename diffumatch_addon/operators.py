@@ -33,7 +33,7 @@ def orientation_notes(final: dict) -> list:
     if final.get("align_race_changed"):
         notes.append("runner-up orientation won")
     if final.get("align_turned"):
-        notes.append("front/back swap turned back")
+        notes.append("half-turn swap corrected")
     if final.get("mirror_fixed"):
         notes.append("mirrored map corrected")
     elif final.get("mirrored"):

@@ -396,12 +396,12 @@ def turned_partner(source: PreparedShape, target: PreparedShape, p2p: np.ndarray
     of the source's three 180-degree self-turns (:func:`self_turns`) that leaves the
     composition covering the most of the source (:func:`map_coverage`), that turn refined
     (:func:`refined_self_turn`), and the composition refined by ZoomOut from
-    ``settings.k_init`` to ``k_end``. A
-    person's front/back swap of the right map, turned about the height axis, is the right map
-    again; and where the right rotation's own map is rough (a large pose change), the turned
-    swap is often the cleaner right map: rotated FAUST_r 082 -> 093, learned mask, the race
-    kept a swap at 51.9 whose turned partner is at 2.3, while the right candidates' own maps
-    were at 9.0 and 9.2 (docs/BENCHMARKS.md, "The turned partner of the kept map").
+    ``settings.k_init`` to ``k_end``. A person's front/back swap of the right map, turned
+    about the height axis, is the right map again; and where the right rotation's own map is
+    rough (a large pose change), the turned swap is often the cleaner right map: rotated
+    FAUST_r 082 -> 093, learned mask, the race kept a swap at 51.9 whose turned partner is at
+    2.3, while the right candidates' own maps were at 9.0 and 9.2 (docs/BENCHMARKS.md, "The
+    turned partner of the kept map").
 
     Returns:
         dict with ``axis`` (the principal axis turned about), ``turn`` (3, 3) the turn of
