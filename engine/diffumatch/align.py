@@ -90,9 +90,14 @@ class Alignment:
     distortion: "MapDistortion | None" = None
 
 
+def _area_centroid(shape: PreparedShape) -> np.ndarray:
+    """(3,) the vertices' mean weighted by their areas (the mass)."""
+    return (shape.mass[:, None] * shape.verts).sum(0) / shape.mass.sum()
+
+
 def _principal_frame(shape: PreparedShape) -> tuple[np.ndarray, np.ndarray]:
     """(variances (3,), axes (3, 3) as columns), area-weighted, largest variance first."""
-    x = shape.verts - (shape.mass[:, None] * shape.verts).sum(0) / shape.mass.sum()
+    x = shape.verts - _area_centroid(shape)
     w, v = np.linalg.eigh((shape.mass[:, None] * x).T @ x)
     return w[::-1], v[:, ::-1]
 
@@ -359,7 +364,7 @@ def self_turns(shape: PreparedShape) -> list:
         from scipy.spatial import cKDTree
 
         axes = principal_axes(shape)
-        centre = (shape.mass[:, None] * shape.verts).sum(0) / shape.mass.sum()
+        centre = _area_centroid(shape)
         tree, turns = cKDTree(shape.verts), []
         for k in range(3):
             H = axes @ np.diag(np.where(np.arange(3) == k, 1.0, -1.0)) @ axes.T  # det +1

@@ -120,8 +120,9 @@ class Correspondence:
             first; see align.polish_rotation) its map ``p2p`` (n_T,; fast modes: refined to the
             race's size), the map's ``coverage``, ``rigidity`` and ``turn_deg``, the turn of the
             refit made from it; align_polish_kept: the index of the run kept.
-        align_turn: fast modes with alignment and ``MatchSettings.align_turn_margin`` > 0 (see
-            :func:`_turn_check`): the kept map's best covering turned partner, its ``axis``,
+        align_turn: fast modes with alignment, a race or a polish, and
+            ``MatchSettings.align_turn_margin`` > 0 (see :func:`_turn_check`, which
+            :func:`_race_fast` runs): the kept map's best covering turned partner, its ``axis``,
             ``p2p`` (n_T,; at the race's size), ``coverage`` and ``mixing``, the kept map's
             ``kept_coverage`` and ``kept_mixing`` (both mixings NaN when the partner covered too
             little to be judged), and whether the partner replaced it (``turned``).

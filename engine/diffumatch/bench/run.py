@@ -56,6 +56,12 @@ def alignment_error_deg(rotation: np.ndarray, S, T, vts_s: np.ndarray, vts_t: np
     return rotation_angle_deg(np.asarray(rotation), ground_truth_rotation(S, T, vts_s, vts_t))
 
 
+def _rounded_or_none(value: float):
+    """A recorded judge's value rounded to 4 places, or None where it is NaN (not computed)."""
+    value = float(value)
+    return round(value, 4) if np.isfinite(value) else None
+
+
 def _mirror_probe(corr, S, T, settings: MatchSettings) -> tuple[dict, np.ndarray, np.ndarray]:
     """The method's map made mirrored (composed with the source's symmetry), then checked.
 
@@ -221,9 +227,8 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
                        "align_polish_kept": corr.align_polish_kept} if corr.align_polish else {}),
                    # the kept map's turned partner (fast modes: at the race's size, before the final ZoomOut)
                    **({"align_turn": {"axis": corr.align_turn["axis"], "turned": corr.align_turn["turned"],
-                                      **{key: round(v, 4) if np.isfinite(v) else None  # None: not judged
-                                         for key in ("coverage", "kept_coverage", "mixing", "kept_mixing")
-                                         for v in [float(corr.align_turn[key])]},
+                                      **{key: _rounded_or_none(corr.align_turn[key])  # None: not judged
+                                         for key in ("coverage", "kept_coverage", "mixing", "kept_mixing")},
                                       "error_x100": error_x100(corr.align_turn["p2p"])}} if corr.align_turn else {}),
                    **probe,
                    "timings": {k: round(v, 4) for k, v in corr.timings.items()},
