@@ -458,21 +458,26 @@ def test_the_fast_race_can_judge_by_mixing(small_creature):
     from diffumatch.pipeline import MatchSettings, match
 
     src, tgt, R = _rotated_elongated_pair(small_creature)
-    settings = MatchSettings(align="auto", k_final=50, align_race_k=40, align_fast_race_by="mixing")
+    # the turn check, which judges every raced map by mixing too, is off: test_the_turn_check_runs_on_every_raced_map
+    settings = MatchSettings(align="auto", k_final=50, align_race_k=40, align_fast_race_by="mixing",
+                             align_turn_margin=0.0)
     out = match(src, tgt, "ini-zoomout-resolvent", settings)
     assert len(out.align_race) >= 2 and _angle_deg(out.rotation, R) < 3.0
     # each raced map is judged refined from the race's size to the final one; the least mixing wins
     values = [r["mixing"] for r in out.align_race]
     assert out.align_race_winner == int(np.argmin(values))
-    assert values[0] == pytest.approx(map_frequency_mixing(src, tgt, out.align_race[0]["p2p"], 40, 50, 10))
+    step = settings.align_race_mixing_step
+    assert values[0] == pytest.approx(map_frequency_mixing(src, tgt, out.align_race[0]["p2p"], 40, 50, step))
     # the polish still keeps each candidate's refit by coverage
-    cov = match(src, tgt, "ini-zoomout-resolvent", MatchSettings(align="auto", k_final=50, align_race_k=40))
+    cov = match(src, tgt, "ini-zoomout-resolvent", MatchSettings(align="auto", k_final=50, align_race_k=40,
+                                                                 align_turn_margin=0.0, align_race_mixing_margin=0.0))
     assert [r["polish_runs"] for r in cov.align_race] == [r["polish_runs"] for r in out.align_race]
     assert all("mixing" not in r for r in cov.align_race)
     # with a margin, coverage picks and a clearly less mixing map far enough from its map overrules it
     for margin, apart in ((0.01, 0.0), (0.01, 0.15), (0.01, 1e9), (2.0, 0.0)):
         both = match(src, tgt, "ini-zoomout-resolvent", MatchSettings(
-            align="auto", k_final=50, align_race_k=40, align_race_mixing_margin=margin, align_race_mixing_apart=apart))
+            align="auto", k_final=50, align_race_k=40, align_race_mixing_margin=margin, align_race_mixing_apart=apart,
+            align_turn_margin=0.0))
         assert [r["mixing"] for r in both.align_race] == pytest.approx(values)
         by_cov = int(np.argmax([r["coverage"] for r in both.align_race]))
         assert [r["apart"] for r in both.align_race] == pytest.approx(
@@ -530,7 +535,8 @@ def test_the_turn_check_keeps_a_right_map_and_takes_a_clearly_less_mixing_partne
     assert turn["kept_coverage"] == out.align_race[out.align_race_winner]["coverage"] > turn["coverage"]
     assert turn["mixing"] > turn["kept_mixing"] + settings.align_turn_margin
     race_map = out.align_race[out.align_race_winner]["p2p"]
-    assert turn["kept_mixing"] == pytest.approx(map_frequency_mixing(src, tgt, race_map, 40, 50, 10))
+    step = settings.align_race_mixing_step
+    assert turn["kept_mixing"] == pytest.approx(map_frequency_mixing(src, tgt, race_map, 40, 50, step))
     assert maps_apart(src, tgt, turn["p2p"], race_map) > 0.2  # the partner is a swap
     assert "align_turn" in out.timings
     off = match(src, tgt, "ini-zoomout-resolvent", MatchSettings(align="auto", k_final=50, align_race_k=40,
@@ -544,10 +550,53 @@ def test_the_turn_check_keeps_a_right_map_and_takes_a_clearly_less_mixing_partne
     # a margin below zero makes any partner win: the map, its fmaps and the rotation become the partner's
     kept = Correspondence(race_map, np.zeros((40, 40), np.float32), np.zeros((30, 30), np.float32), "x",
                           rotation=out.rotation)
-    _turn_check(kept, src, tgt, MatchSettings(k_final=40), (40, 50, 10), -1.0, 1.0, None)
+    _turn_check(kept, src, tgt, MatchSettings(k_final=40, align_turn_margin=-1.0, align_turn_coverage_gap=1.0),
+                (40, 50, 10), None)
     assert kept.align_turn["turned"] and np.array_equal(kept.p2p, kept.align_turn["p2p"])
     assert kept.fmap.shape == (40, 40) and np.abs(kept.fmap).sum() > 0 and kept.fmap_init.shape == (30, 30)
     assert _angle_deg(kept.rotation, out.rotation) == pytest.approx(180.0, abs=1e-3)
+
+
+def test_the_turn_check_runs_on_every_raced_map(small_creature):
+    from diffumatch.align import Alignment, MapDistortion, map_coverage, map_frequency_mixing, self_turns
+    from diffumatch.pipeline import Correspondence, MatchSettings, _turn_race, match
+
+    # a right run and a swapped one: the swap's partner is the right map, the right map's a swap
+    v, f = _elongated(small_creature)
+    src, tgt = prepare_shape(v, f, k=60), prepare_shape(v, f, k=60)  # vertex i <-> vertex i is right
+    right = np.arange(src.n_verts)
+    H, swap = self_turns(src)[0]
+    mixing_k = (40, 50, 10)
+
+    def run(p2p):
+        result = Correspondence(p2p, np.zeros((40, 40), np.float32), np.zeros((30, 30), np.float32), "x")
+        return {"result": result, "rotation": result.rotation, "coverage": map_coverage(src, p2p),
+                "mixing": map_frequency_mixing(src, tgt, p2p, *mixing_k)}
+
+    race = [run(right), run(swap)]
+    alignment = Alignment(np.eye(3), 0.1, [0.1], 2, [H], MapDistortion(src, tgt, n_samples=100))
+    _turn_race(race, alignment, src, tgt, MatchSettings(k_final=40, align_turn_coverage_gap=1.0), mixing_k, None)
+    assert [r["turned"] for r in race] == [False, True]
+    assert np.array_equal(race[0]["result"].p2p, right)
+    turned = race[1]["result"]
+    assert np.mean(turned.p2p == right) > 0.9
+    assert np.allclose(turned.rotation, H) and np.allclose(race[1]["rotation"], H)
+    # the turned run is judged as its new map: the race compares the partner, not the swap
+    assert race[1]["coverage"] == pytest.approx(map_coverage(src, turned.p2p))
+    assert race[1]["coverage"] > 0.9
+    assert race[1]["mixing"] == turned.align_turn["mixing"] < race[0]["mixing"] + 0.01
+    assert {"distortion", "orientation", "rigidity"} <= set(race[1])
+
+    # in the pipeline: every raced map is checked and recorded; with only the kept map checked, none is
+    src, tgt, R = _rotated_elongated_pair(small_creature)
+    base = dict(align="auto", k_final=50, align_race_k=40, align_turn_coverage_gap=1.0)
+    each = match(src, tgt, "ini-zoomout-resolvent", MatchSettings(**base))
+    kept_only = match(src, tgt, "ini-zoomout-resolvent", MatchSettings(**base, align_turn_each=False))
+    assert len(each.align_race) >= 2 and _angle_deg(each.rotation, R) < 3.0
+    assert all(isinstance(r["turned"], bool) and "mixing" in r for r in each.align_race)
+    assert all("turned" not in r for r in kept_only.align_race)
+    assert each.align_turn["kept_coverage"] == kept_only.align_turn["kept_coverage"]
+    assert np.array_equal(each.p2p, kept_only.p2p)  # the right map mixes least either way
 
 
 def test_polish_can_keep_the_most_rigid_run(small_creature):

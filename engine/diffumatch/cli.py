@@ -41,6 +41,10 @@ def _settings(args):
         s.align_turn_margin = args.align_turn_margin
     if getattr(args, "align_turn_coverage_gap", None) is not None:
         s.align_turn_coverage_gap = args.align_turn_coverage_gap
+    if getattr(args, "align_turn_each", None) is not None:
+        s.align_turn_each = bool(args.align_turn_each)
+    if getattr(args, "align_turn_samples", None) is not None:
+        s.align_turn_samples = args.align_turn_samples
     if getattr(args, "align_fast_race", None) is not None:
         s.align_fast_race = args.align_fast_race
     if getattr(args, "align_race_draws", None) is not None:
@@ -344,6 +348,12 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--align-turn-coverage-gap", type=float, default=None, metavar="G",
                         help="with the turn check: judge only a partner that covers at most G less of the source "
                              "than the kept map (default %g)" % MatchSettings.align_turn_coverage_gap)
+        sp.add_argument("--align-turn-each", type=int, default=None, choices=[0, 1],
+                        help="with the turn check and a race: 1 checks every raced map before the race is judged, "
+                             "0 only the kept one (default %d)" % MatchSettings.align_turn_each)
+        sp.add_argument("--align-turn-samples", type=int, default=None, metavar="N",
+                        help="with the turn check: the partner's ZoomOuts run on N target samples (0: every vertex; "
+                             "default %d)" % MatchSettings.align_turn_samples)
         sp.add_argument("--no-mirror-check", action="store_true",
                         help="keep a mirrored (orientation-reversing) map as the method returns it")
 

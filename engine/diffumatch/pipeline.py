@@ -65,17 +65,22 @@ class MatchSettings:
     align_race_k: int = 60         # fast modes: the race compares maps refined to this size
     align_race_draws: int = 1      # fast modes: judge each raced candidate by the mean over its polished map and
     # the maps of networks of this many - 1 further seeds from its polished rotation (_race_fast)
-    align_race_mixing_margin: float = 0.0  # fast modes, > 0: the race's pick gives way to a candidate whose map,
-    # refined to k_final, mixes frequencies less by more than this (align.map_frequency_mixing); 0: off
-    align_race_mixing_step: int = 10  # the mixing judge's ZoomOut step (align.map_frequency_mixing); 10 kept
-    # all 120 first-40 picks of step 5 at half its cost (docs/BENCHMARKS.md, "Only a swap may overrule the race")
+    align_race_mixing_margin: float = 0.01  # fast modes, > 0: the race's pick gives way to a candidate whose map,
+    # refined to k_final, mixes frequencies less by more than this (align.map_frequency_mixing); 0: off; on with
+    # the turn check of every raced map (docs/BENCHMARKS.md, "The turned partner of every raced map")
+    align_race_mixing_step: int = 20  # the mixing judge's ZoomOut step (align.map_frequency_mixing); 10 kept
+    # all 120 first-40 picks of step 5 at half its cost (docs/BENCHMARKS.md, "Only a swap may overrule the race"),
+    # 20 every pick of 10 in the scratch study of "The turned partner of every raced map"
     align_race_mixing_apart: float = 0.15  # with the margin: only a map this far from the pick's may overrule it
     # (align.maps_apart): a swap is 0.19-0.59 away, FAUST_r 081 -> 098's tilted maps 0.096 (learned), 0.113 (resolvent)
     align_turn_margin: float = 0.01  # fast modes, > 0: the kept map gives way to its best covering 180-degree
     # turned partner if that, refined to k_final, mixes frequencies less by more than this (_turn_check); 0: off;
     # rotated, learned mask: FAUST_r 3.06 against 4.53 (190), SCAPE_a 8.50 against 9.90 (40)
+    align_turn_each: bool = True   # with a race: the turn check on every raced map before the race is judged,
+    # not only on the kept one (_turn_race)
     align_turn_coverage_gap: float = 0.05  # the turn check judges only a partner that covers at most this much
     # less of the source than the kept map: every partner that won covered within 0.025 (_turn_check)
+    align_turn_samples: int = 2000  # the partner's ZoomOuts run on this many target samples (0: every vertex)
     align_race_mask: str = ""      # fast modes: the mask of the race's and polish's maps ("": the method's own);
     # the winning rotation then gets the method's own map (_race_fast)
     align_polish: int = 3          # fast modes: rigid refits of each race candidate through its own map (0: off);
@@ -400,49 +405,73 @@ def _polish(out: Correspondence, run, source, target, rounds: int, min_deg: floa
 
 def _record_race(out: Correspondence, race: list, winner: int) -> None:
     out.align_race = [{"distortion": r["distortion"], "orientation": r["orientation"], "coverage": r["coverage"],
-                       "rigidity": r["rigidity"], **({key: r[key] for key in ("mixing", "apart") if key in r}),
+                       "rigidity": r["rigidity"],
+                       **({key: r[key] for key in ("mixing", "apart", "turned") if key in r}),
                        "polish_runs": max(len(r["result"].align_polish) - 1, 0),
                        "draws": r.get("draws", []), "p2p": r["result"].p2p} for r in race]
     out.align_race_winner = winner
 
 
-def _turn_check(out: Correspondence, source, target, settings: MatchSettings, mixing_k: tuple, margin: float,
-                coverage_gap: float, should_cancel) -> None:
-    """Replace the kept map by its turned partner if that mixes frequencies clearly less.
+def _turn_check(out: Correspondence, source, target, settings: MatchSettings, mixing_k: tuple, should_cancel,
+                kept: dict | None = None) -> bool:
+    """Replace the map ``out.p2p`` by its turned partner if that mixes frequencies clearly less.
 
-    The partner is the best covering of the kept map ``out.p2p`` followed by one of the
-    source's 180-degree self-turns (:func:`~diffumatch.align.turned_partner`): a person's
-    front/back swap turned about the height axis is the right map again. A swap and the right
-    map cover the source about as much, but refined from the race's size to the final one
-    the swap mixes frequencies more (:func:`~diffumatch.align.map_frequency_mixing`, with
-    ``mixing_k``). So the partner replaces the kept map, and the source's rotation gains the
-    turn, when it mixes less by more than ``margin``. Unlike a raced runner-up, whose own map
-    from a rotation may be rough, the partner is as clean as the kept map: rotated FAUST_r,
-    all 190 pairs, learned mask, 3.06 against 4.53 without the check; on SCAPE_a it also
-    turns a right map into a swap whose refined map mixes less (docs/BENCHMARKS.md, "The
-    turned partner of the kept map"). A partner that covers the source less than the kept map
-    by more than ``coverage_gap`` is not judged by mixing (two ZoomOuts to the final size): the
-    partners that won on the rows covered within 0.025 of the kept map, and more than half the
-    partners on FAUST_r fall further below. Records ``out.align_turn``.
+    The partner is the best covering of the map followed by one of the source's 180-degree
+    self-turns (:func:`~diffumatch.align.turned_partner`): a person's front/back swap turned
+    about the height axis is the right map again. A swap and the right map cover the source
+    about as much, but refined from the race's size to the final one the swap mixes
+    frequencies more (:func:`~diffumatch.align.map_frequency_mixing`, with ``mixing_k``). So
+    the partner replaces the map, and the source's rotation gains the turn, when it mixes
+    less by more than ``settings.align_turn_margin``. Unlike a raced runner-up, whose own map from a rotation may
+    be rough, the partner is as clean as the map it comes from: rotated FAUST_r, all 190
+    pairs, learned mask, 3.06 against 4.53 without the check; on SCAPE_a it also turns a
+    right map into a swap whose refined map mixes less (docs/BENCHMARKS.md, "The turned
+    partner of the kept map"). A partner that covers the source less than the map by more
+    than ``settings.align_turn_coverage_gap`` is not judged by mixing (two ZoomOuts to the final size): the
+    partners that won on the rows covered within 0.025 of their map, and more than half the
+    partners on FAUST_r fall further below. The partner's ZoomOuts run on
+    ``settings.align_turn_samples`` target samples. ``kept``: the map's ``coverage`` and
+    ``mixing`` where already judged (a race's run). Records ``out.align_turn``; returns whether
+    it turned.
     """
     from .align import map_coverage, map_frequency_mixing, turned_partner
 
     t0 = time.perf_counter()
-    partner = turned_partner(source, target, out.p2p, settings, out.fmap.shape[0], should_cancel)
-    kept = out.align_race[out.align_race_winner] if out.align_race else {}
+    kept = kept or {}
+    partner = turned_partner(source, target, out.p2p, replace(settings, zoomout_samples=settings.align_turn_samples),
+                             out.fmap.shape[0], should_cancel)
     kept_coverage = kept["coverage"] if "coverage" in kept else map_coverage(source, out.p2p)
     mixing = kept_mixing = float("nan")
-    if partner["coverage"] >= kept_coverage - coverage_gap:
+    if partner["coverage"] >= kept_coverage - settings.align_turn_coverage_gap:
         kept_mixing = kept["mixing"] if "mixing" in kept else map_frequency_mixing(source, target, out.p2p, *mixing_k)
         check_cancel(should_cancel)
         mixing = map_frequency_mixing(source, target, partner["p2p"], *mixing_k)
-    turned = bool(mixing < kept_mixing - margin)  # False when not judged (NaN)
+    turned = bool(mixing < kept_mixing - settings.align_turn_margin)  # False when not judged (NaN)
     out.align_turn = {"axis": partner["axis"], "p2p": partner["p2p"], "coverage": partner["coverage"],
                       "kept_coverage": kept_coverage, "mixing": mixing, "kept_mixing": kept_mixing, "turned": turned}
     if turned:
         out.p2p, out.rotation = partner["p2p"], out.rotation @ partner["turn"]
         out.fmap, out.fmap_init = partner["fmap"].cpu().numpy(), partner["fmap_init"].cpu().numpy()
-    out.timings["align_turn"] = time.perf_counter() - t0
+    out.timings["align_turn"] = out.timings.get("align_turn", 0.0) + time.perf_counter() - t0
+    return turned
+
+
+def _turn_race(race: list, alignment, source, target, settings: MatchSettings, mixing_k: tuple,
+               should_cancel) -> None:
+    """The turn check (:func:`_turn_check`) on each of the race's runs (dicts from
+    :func:`~diffumatch.align.race_runners_up`, judged with ``mixing``): a run whose partner
+    wins takes the partner's map, rotation and judges. A right candidate's own map can be
+    rougher than the turned partner of a swapped candidate's clean map, which only the
+    kept map's check would miss when the race keeps the rough right one (docs/BENCHMARKS.md,
+    "The turned partner of every raced map")."""
+    from .align import map_judges
+
+    for r in race:
+        result = r["result"]
+        if _turn_check(result, source, target, settings, mixing_k, should_cancel, kept=r):
+            r.update(map_judges(alignment, source, target, result.p2p), mixing=result.align_turn["mixing"],
+                     rotation=result.rotation)
+        r["turned"] = result.align_turn["turned"]
 
 
 def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignment, race_progress, progress,
@@ -522,13 +551,17 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
 
     t0 = time.perf_counter()
     out = polished_run(0, alignment.rotation)
+    turn_each = s.align_turn_margin > 0 and s.align_turn_each and alignment.runners_up
     if alignment.runners_up:
         margin = s.align_race_mixing_margin
         winner, race = race_runners_up(out, alignment, polished_run, source, target, by=by,
-                                       mixing_k=mixing_k if by == "mixing" or margin > 0 else None)
+                                       mixing_k=mixing_k if by == "mixing" or margin > 0 or turn_each else None)
         for k, r in enumerate(race):  # each run's polished rotation, not the one it started from
             r["rotation"] = r["result"].rotation
             r["draws"] = draws[k]
+        if turn_each:  # each run's map may give way to its turned partner before the race is judged
+            _turn_race(race, alignment, source, target, race_settings, mixing_k, should_cancel)
+            winner = best_judged(race, by)
         if n_draws > 1:  # judged by the mean over each candidate's draws
             winner = best_judged([{by: float(np.mean([r[by]] + r["draws"]))} for r in race], by)
         if margin > 0:  # a clearly less mixing swap of the pick's map overrules the race's criterion
@@ -539,9 +572,9 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
         # the race's own cost is the losers' runs and polish and the judging; the winner's are its map's
         out.timings = {**out.timings, "align_race": time.perf_counter() - t0 - sum(out.timings.values())}
         _record_race(out, race, winner)
-    if s.align_turn_margin > 0:
-        _turn_check(out, source, target, race_settings, mixing_k, s.align_turn_margin, s.align_turn_coverage_gap,
-                    should_cancel)
+    if s.align_turn_margin > 0 and not turn_each:
+        _turn_check(out, source, target, race_settings, mixing_k, should_cancel,
+                    kept=out.align_race[out.align_race_winner] if out.align_race else None)
     if race_kind != kind:
         # the race only chose the rotation: the method's own map from there, whole; the
         # winner's race map becomes part of the race's cost

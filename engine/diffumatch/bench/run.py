@@ -214,6 +214,7 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
                                        "coverage": round(r["coverage"], 4),
                                        "rigidity": round(r["rigidity"], 4),
                                        **({key: round(r[key], 4) for key in ("mixing", "apart") if key in r}),
+                                       **({"turned": r["turned"]} if "turned" in r else {}),
                                        "polish_runs": r["polish_runs"],
                                        **({"draws": [round(v, 4) for v in r["draws"]]} if r.get("draws") else {}),
                                        "error_x100": error_x100(r["p2p"])}
