@@ -116,7 +116,9 @@ class Correspondence:
             ``MatchSettings.align_race_k``, each after its own polish): per run, the first's
             first, a dict with its map ``p2p`` (n_T,), its ``distortion``, ``orientation``,
             ``coverage``, ``rigidity`` and, when judged, ``mixing`` (align.map_judges) and ``apart``
-            (align.maps_apart from the race's pick before the mixing check), ``polish_runs``, the runs
+            (align.maps_apart from the race's pick before the mixing check), ``turned`` (with the
+            turn check of every raced map: whether its map, and the judges above, are its turned
+            partner's; :func:`_turn_race`), ``polish_runs``, the runs
             its polish added, and ``draws`` (fast modes), the race judge's values of the maps
             of its other networks (``MatchSettings.align_race_draws``); align_race_winner:
             the index of the run kept.
@@ -127,10 +129,12 @@ class Correspondence:
             refit made from it; align_polish_kept: the index of the run kept.
         align_turn: fast modes with alignment, a race or a polish, and
             ``MatchSettings.align_turn_margin`` > 0 (see :func:`_turn_check`, which
-            :func:`_race_fast` runs): the kept map's best covering turned partner, its ``axis``,
-            ``p2p`` (n_T,; at the race's size), ``coverage`` and ``mixing``, the kept map's
-            ``kept_coverage`` and ``kept_mixing`` (both mixings NaN when the partner covered too
-            little to be judged), and whether the partner replaced it (``turned``).
+            :func:`_race_fast` runs): the check of the kept run's map (with a race and
+            ``MatchSettings.align_turn_each``, the one its run got before the race was judged):
+            that map's best covering turned partner, its ``axis``, ``p2p`` (n_T,; at the race's
+            size), ``coverage`` and ``mixing``, the checked map's ``kept_coverage`` and
+            ``kept_mixing`` (both mixings NaN when the partner covered too little to be judged),
+            and whether the partner replaced it (``turned``).
     """
 
     p2p: np.ndarray
