@@ -426,14 +426,15 @@ def _turn_check(out: Correspondence, source, target, settings: MatchSettings, mi
     about as much, but refined from the race's size to the final one the swap mixes
     frequencies more (:func:`~diffumatch.align.map_frequency_mixing`, with ``mixing_k``). So
     the partner replaces the map, and the source's rotation gains the turn, when it mixes
-    less by more than ``settings.align_turn_margin``. Unlike a raced runner-up, whose own map from a rotation may
-    be rough, the partner is as clean as the map it comes from: rotated FAUST_r, all 190
-    pairs, learned mask, 3.06 against 4.53 without the check; on SCAPE_a it also turns a
-    right map into a swap whose refined map mixes less (docs/BENCHMARKS.md, "The turned
-    partner of the kept map"). A partner that covers the source less than the map by more
-    than ``settings.align_turn_coverage_gap`` is not judged by mixing (two ZoomOuts to the final size): the
-    partners that won on the rows covered within 0.025 of their map, and more than half the
-    partners on FAUST_r fall further below. The partner's ZoomOuts run on
+    less by more than ``settings.align_turn_margin``. Unlike a raced runner-up, whose own
+    map from a rotation may be rough, the partner is as clean as the map it comes from:
+    rotated FAUST_r, all 190 pairs, learned mask, 3.06 against 4.53 without the check; on
+    SCAPE_a it also turns a right map into a swap whose refined map mixes less
+    (docs/BENCHMARKS.md, "The turned partner of the kept map"). A partner that covers the
+    source less than the map by more than ``settings.align_turn_coverage_gap`` is not judged
+    by mixing (two ZoomOuts to the final size): the partners that won on the rows covered
+    within 0.025 of their map, and more than half the partners on FAUST_r fall further
+    below. The partner's ZoomOuts run on
     ``settings.align_turn_samples`` target samples. ``kept``: the map's ``coverage`` and
     ``mixing`` where already judged (a race's run). Records ``out.align_turn``; returns whether
     it turned.
@@ -507,9 +508,11 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
     the right map, but its refined map mixes more; between two maps of the right way round,
     a few tens of degrees apart, mixing tells nothing that coverage does not
     (docs/BENCHMARKS.md, "Judging the race by how much a refined map mixes frequencies",
-    "Only a swap may overrule the race"). Last, with ``settings.align_turn_margin`` > 0, the
-    kept map may give way to its turned partner (:func:`_turn_check`); the result is then that
-    partner's map refined on to ``k_final``, not a map :func:`ini_zoomout` gives from a rotation.
+    "Only a swap may overrule the race"). With ``settings.align_turn_margin`` > 0, each raced
+    map first may give way to its turned partner (:func:`_turn_race`, before the race is
+    judged and overruled; with ``settings.align_turn_each`` off, or no race, only the kept map,
+    at the end: :func:`_turn_check`); where a partner is kept, the result is that partner's
+    map refined on to ``k_final``, not a map :func:`ini_zoomout` gives from a rotation.
     """
     from .align import POLISH_CRITERIA, best_judged, map_judge, maps_apart, mixing_overrule, race_runners_up
 
@@ -555,7 +558,7 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
 
     t0 = time.perf_counter()
     out = polished_run(0, alignment.rotation)
-    turn_each = s.align_turn_margin > 0 and s.align_turn_each and alignment.runners_up
+    turn_each = bool(s.align_turn_margin > 0 and s.align_turn_each and alignment.runners_up)
     if alignment.runners_up:
         margin = s.align_race_mixing_margin
         winner, race = race_runners_up(out, alignment, polished_run, source, target, by=by,
