@@ -330,7 +330,7 @@ def build_parser() -> argparse.ArgumentParser:
                              "(default %s)" % MatchSettings.align_fast_race_by)
         sp.add_argument("--align-race-mixing-margin", type=float, default=None, metavar="M",
                         help="fast modes with --align auto: the race's pick gives way to a candidate whose map, "
-                             "refined to the final size, mixes frequencies less by more than M (default %g: off)"
+                             "refined to the final size, mixes frequencies less by more than M (default %g; 0: off)"
                              % MatchSettings.align_race_mixing_margin)
         sp.add_argument("--align-race-mixing-step", type=int, default=None, metavar="N",
                         help="fast modes with a mixing margin: the ZoomOut step of the judge's refinement "
@@ -341,7 +341,8 @@ def build_parser() -> argparse.ArgumentParser:
                              "source's area; default %g)"
                              % MatchSettings.align_race_mixing_apart)
         sp.add_argument("--align-turn-margin", type=float, default=None, metavar="M",
-                        help="fast modes with --align auto: the kept map gives way to its best covering partner "
+                        help="fast modes with --align auto: each raced map (or the kept one, with --align-turn-each "
+                             "0) gives way to its best covering partner "
                              "through a 180-degree turn of the source about one of its principal axes if that, "
                              "refined to the final size, mixes frequencies less by more than M (default %g; 0 "
                              "turns it off)" % MatchSettings.align_turn_margin)

@@ -73,9 +73,10 @@ class MatchSettings:
     # 20 every pick of 10 in the scratch study of "The turned partner of every raced map"
     align_race_mixing_apart: float = 0.15  # with the margin: only a map this far from the pick's may overrule it
     # (align.maps_apart): a swap is 0.19-0.59 away, FAUST_r 081 -> 098's tilted maps 0.096 (learned), 0.113 (resolvent)
-    align_turn_margin: float = 0.01  # fast modes, > 0: the kept map gives way to its best covering 180-degree
-    # turned partner if that, refined to k_final, mixes frequencies less by more than this (_turn_check); 0: off;
-    # rotated, learned mask: FAUST_r 3.06 against 4.53 (190), SCAPE_a 8.50 against 9.90 (40)
+    align_turn_margin: float = 0.01  # fast modes, > 0: a raced (or the kept) map gives way to its best covering
+    # 180-degree turned partner if that, refined to k_final, mixes frequencies less by more than this (_turn_check);
+    # 0: off; rotated, learned mask, kept map only: FAUST_r 3.06 against 4.53 (190), SCAPE_a 8.50 against 9.90 (40);
+    # every raced map: FAUST_r 2.88 (190), SCAPE_a 7.84 (40)
     align_turn_each: bool = True   # with a race: the turn check on every raced map before the race is judged,
     # not only on the kept one (_turn_race)
     align_turn_coverage_gap: float = 0.05  # the turn check judges only a partner that covers at most this much
