@@ -435,10 +435,9 @@ def _turn_check(out: Correspondence, source, target, settings: MatchSettings, mi
     source less than the map by more than ``settings.align_turn_coverage_gap`` is not judged
     by mixing (two ZoomOuts to the final size): the partners that won on the rows covered
     within 0.025 of their map, and more than half the partners on FAUST_r fall further
-    below. The partner's ZoomOuts run on
-    ``settings.align_turn_samples`` target samples. ``kept``: the map's ``coverage`` and
-    ``mixing`` where already judged (a race's run). Records ``out.align_turn``; returns whether
-    it turned.
+    below. The partner's ZoomOuts run on ``settings.align_turn_samples`` target samples.
+    ``kept``: the map's ``coverage`` and ``mixing`` where already judged (a race's run).
+    Records ``out.align_turn``; returns whether it turned.
     """
     from .align import map_coverage, map_frequency_mixing, turned_partner
 
@@ -458,7 +457,7 @@ def _turn_check(out: Correspondence, source, target, settings: MatchSettings, mi
     if turned:
         out.p2p, out.rotation = partner["p2p"], out.rotation @ partner["turn"]
         out.fmap, out.fmap_init = partner["fmap"].cpu().numpy(), partner["fmap_init"].cpu().numpy()
-    out.timings["align_turn"] = out.timings.get("align_turn", 0.0) + time.perf_counter() - t0
+    out.timings["align_turn"] = time.perf_counter() - t0  # each map is checked once
     return turned
 
 

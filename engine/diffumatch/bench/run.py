@@ -226,7 +226,7 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
                                          "error_x100": error_x100(r["p2p"])}
                                         for r in corr.align_polish],
                        "align_polish_kept": corr.align_polish_kept} if corr.align_polish else {}),
-                   # the kept map's turned partner (fast modes: at the race's size, before the final ZoomOut)
+                   # the turn check of the kept run's map (fast modes: at the race's size, before the final ZoomOut)
                    **({"align_turn": {"axis": corr.align_turn["axis"], "turned": corr.align_turn["turned"],
                                       **{key: _rounded_or_none(corr.align_turn[key])  # None: not judged
                                          for key in ("coverage", "kept_coverage", "mixing", "kept_mixing")},
