@@ -599,6 +599,65 @@ def test_the_turn_check_runs_on_every_raced_map(small_creature):
     assert np.array_equal(each.p2p, kept_only.p2p)  # the right map mixes least either way
 
 
+def test_axis_turns_are_the_rotations_about_the_axes():
+    from diffumatch.align import SEARCH_AXES, axis_turn
+
+    for axis in SEARCH_AXES:
+        assert np.allclose(axis_turn(axis, 20.0), Rotation.from_rotvec(np.radians(20.0) * axis).as_matrix())
+    assert np.allclose(axis_turn(SEARCH_AXES[0], 0.0), np.eye(3))
+
+
+def test_the_search_climbs_to_the_best_covering_rotation(small_creature):
+    from diffumatch.align import map_coverage, search_rotation
+
+    # a stand-in run whose map covers more of the source the nearer its rotation is to R:
+    # vertex i maps to itself when the rotation is R and to fewer distinct vertices the
+    # further off it is; the search must walk there in 20- and 10-degree steps
+    src = prepare_shape(*small_creature)
+    R = Rotation.from_euler("xyz", [10, -50, 0], degrees=True).as_matrix()
+    calls = []
+
+    class Result:
+        def __init__(self, p2p):
+            self.p2p = p2p
+
+    def run(k, Q):
+        calls.append(k)
+        keep = max(1, int(src.n_verts * (1.0 - _angle_deg(Q, R) / 180.0) ** 4))
+        return Result(np.arange(src.n_verts) % keep)
+
+    start = Rotation.from_euler("xyz", [10, -10, 0], degrees=True).as_matrix()  # 40 degrees about y off R
+    kept, runs = search_rotation(start, map_coverage(src, run(0, start).p2p), run, src, degrees=(20.0, 10.0),
+                                 max_runs=30)
+    assert calls == list(range(len(runs) + 1)) and len(runs) <= 30
+    assert kept >= 0 and _angle_deg(runs[kept]["rotation"], R) < 1e-6  # two 20-degree turns about -y
+    assert runs[kept]["coverage"] == max(r["coverage"] for r in runs)
+    assert {r["degrees"] for r in runs} == {20.0, 10.0}  # after the 20-degree steps stop helping, the 10s try
+    # from the best rotation itself nothing covers more: the start is kept, within the budget
+    calls.clear()
+    kept, runs = search_rotation(R, map_coverage(src, run(0, R).p2p), run, src, degrees=(20.0, 10.0), max_runs=8)
+    assert kept == -1 and len(runs) == 8 and [r["degrees"] for r in runs] == [20.0] * 6 + [10.0] * 2
+
+
+def test_the_fast_mode_searches_the_kept_rotation(small_creature):
+    from diffumatch.pipeline import MatchSettings, match
+
+    src, tgt, R = _rotated_elongated_pair(small_creature)
+    base = dict(align="auto", k_final=50, align_race_k=40, align_search_samples=0)
+    off = match(src, tgt, "ini-zoomout-resolvent", MatchSettings(**base, align_search=0))
+    on = match(src, tgt, "ini-zoomout-resolvent", MatchSettings(**base, align_search=8))
+    assert off.align_search == [] and "align_search" not in off.timings
+    assert 6 <= len(on.align_search) <= 8 and "align_search" in on.timings
+    assert all(set(r) == {"coverage", "degrees", "p2p"} for r in on.align_search)
+    # the rotation found is right either way; a run the search keeps covers more than the race's map
+    assert _angle_deg(on.rotation, R) < 12.0 and on.p2p.shape == (tgt.n_verts,)
+    if on.align_search_kept >= 0:
+        kept = on.align_search[on.align_search_kept]
+        assert kept["coverage"] > on.align_race[on.align_race_winner]["coverage"]
+    else:
+        assert np.array_equal(on.p2p, off.p2p) and np.allclose(on.rotation, off.rotation)
+
+
 def test_polish_can_keep_the_most_rigid_run(small_creature):
     from diffumatch.pipeline import MatchSettings, ini_zoomout
 

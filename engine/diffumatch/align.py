@@ -509,6 +509,60 @@ def polish_rotation(first, rotation: np.ndarray, run, source: PreparedShape, tar
     return len(runs) - 1 - best_judged(runs[::-1], keep_by), runs  # a tie goes to the later fit
 
 
+SEARCH_AXES = np.vstack([np.eye(3), -np.eye(3)])  # (6, 3) the turns a search step tries: about +-x, +-y, +-z
+
+
+def axis_turn(axis: np.ndarray, degrees: float) -> np.ndarray:
+    """(3, 3) the rotation by ``degrees`` about the unit ``axis`` (3,) (Rodrigues)."""
+    a = np.radians(degrees)
+    K = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    return np.eye(3) + np.sin(a) * K + (1.0 - np.cos(a)) * (K @ K)
+
+
+def search_rotation(rotation: np.ndarray, coverage: float, run, source: PreparedShape, *,
+                    degrees: tuple, max_runs: int) -> tuple[int, list]:
+    """Hill-climb the source rotation by the coverage of its map (:func:`map_coverage`).
+
+    Each step turns the best rotation so far by ``degrees[i]`` about each of the target
+    frame's six axis directions (:data:`SEARCH_AXES`), runs the method from each, and moves
+    to the best covering one if it covers more than the best so far; when none does, the
+    next, smaller angle of ``degrees`` is tried. At most ``max_runs`` runs in all.
+
+    Why not the rigid refits of :func:`polish_rotation` alone: between two poses of a figure
+    the rotation whose map is best is not the rigid fit through the map. On FAUST_r 087 -> 098
+    (aligned data) the map from the identity is at 3.4 (x100, race size), and the refits from
+    there walk away, 19-32 degrees, to 8.1-17.0; the ground-truth landmarks' fit gives 17.3.
+    Around a right rotation coverage ranks the maps well: over 10-30 degree turns of the
+    identity on seven large-pose FAUST_r pairs the best covering map averages 4.74 against
+    7.09 for the identity's and 4.70 for the best (docs/BENCHMARKS.md, "Searching the kept
+    rotation by coverage").
+
+    Args:
+        rotation: (3, 3) the start, whose map covers ``coverage`` of the source.
+        run: ``run(k, rotation) -> result`` (``p2p`` (n_T,) attribute), for search run k = 1, 2, ...
+    Returns:
+        (kept, runs): the index of the best covering run (-1: none covered more than the
+        start), and per run a dict with its ``rotation``, ``result``, ``coverage`` and
+        ``degrees`` (the step's angle).
+    """
+    runs, best, best_coverage = [], -1, coverage
+    for deg in degrees:
+        while len(runs) < max_runs:
+            start = runs[best]["rotation"] if best >= 0 else rotation
+            step = []
+            for axis in SEARCH_AXES[:max_runs - len(runs)]:
+                R = axis_turn(axis, deg) @ start
+                result = run(len(runs) + 1, R)
+                runs.append({"rotation": R, "result": result, "coverage": map_coverage(source, result.p2p),
+                             "degrees": float(deg)})
+                step.append(len(runs) - 1)
+            top = max(step, key=lambda i: runs[i]["coverage"])
+            if runs[top]["coverage"] <= best_coverage:
+                break  # no turn of this size helps: try the next, smaller one
+            best, best_coverage = top, runs[top]["coverage"]
+    return best, runs
+
+
 def rotation_angle_deg(A: np.ndarray, B: np.ndarray) -> float:
     """Angle (degrees) of the rotation taking A to B."""
     return float(np.degrees(np.arccos(np.clip((np.trace(A.T @ B) - 1.0) / 2.0, -1.0, 1.0))))

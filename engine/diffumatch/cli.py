@@ -45,6 +45,12 @@ def _settings(args):
         s.align_turn_each = bool(args.align_turn_each)
     if getattr(args, "align_turn_samples", None) is not None:
         s.align_turn_samples = args.align_turn_samples
+    if getattr(args, "align_search", None) is not None:
+        s.align_search = args.align_search
+    if getattr(args, "align_search_deg", None):
+        s.align_search_deg = tuple(float(d) for d in args.align_search_deg.split(","))
+    if getattr(args, "align_search_samples", None) is not None:
+        s.align_search_samples = args.align_search_samples
     if getattr(args, "align_fast_race", None) is not None:
         s.align_fast_race = args.align_fast_race
     if getattr(args, "align_race_draws", None) is not None:
@@ -355,6 +361,16 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--align-turn-samples", type=int, default=None, metavar="N",
                         help="with the turn check: the partner's ZoomOuts run on N target samples (0: every vertex; "
                              "default %d)" % MatchSettings.align_turn_samples)
+        sp.add_argument("--align-search", type=int, default=None, metavar="N",
+                        help="fast modes with --align auto: after the race, at most N runs hill-climb the kept "
+                             "rotation by turns about the target's axes, keeping the map that covers the most of "
+                             "the source (default %d; 0: off)" % MatchSettings.align_search)
+        sp.add_argument("--align-search-deg", default=None, metavar="D1,D2,...",
+                        help="the search's turns in degrees, largest first (default %s)"
+                             % ",".join("%g" % d for d in MatchSettings.align_search_deg))
+        sp.add_argument("--align-search-samples", type=int, default=None, metavar="N",
+                        help="the search's ZoomOuts run on N target samples (0: every vertex; default %d)"
+                             % MatchSettings.align_search_samples)
         sp.add_argument("--no-mirror-check", action="store_true",
                         help="keep a mirrored (orientation-reversing) map as the method returns it")
 

@@ -87,6 +87,10 @@ class MatchSettings:
     align_polish: int = 3          # fast modes: rigid refits of each race candidate through its own map (0: off);
     # 3 rather than 2, rotated, learned mask: FAUST_r 4.53 against 4.77 (190), TOSCA_r 5.72 against 6.00 (40)
     align_polish_min_deg: float = 3.0  # stop polishing when a refit turns the source by less
+    align_search: int = 24         # fast modes: at most this many runs hill-climb the kept rotation by coverage
+    # (align.search_rotation; 0: off)
+    align_search_deg: tuple = (20.0, 10.0)  # the search's turns, largest first
+    align_search_samples: int = 2000  # the search's ZoomOuts run on this many target samples (0: every vertex)
     align_polish_full: int = 2     # full mode: the same refits through its final map, each a whole run (0: off);
     # with the race at 2, rotated: FAUST_r 1.62 (first 40), SCAPE_a 7.28 (40), TOSCA_r 2.91 (30)
     align_polish_full_min_deg: float = 10.0  # full mode's stop: turns of 3-8 degrees left its error within 0.1
@@ -136,6 +140,10 @@ class Correspondence:
             size), ``coverage`` and ``mixing``, the checked map's ``kept_coverage`` and
             ``kept_mixing`` (both mixings NaN when the partner covered too little to be judged),
             and whether the partner replaced it (``turned``).
+        align_search: fast modes with alignment and ``MatchSettings.align_search`` > 0 (see
+            :func:`_search`): per search run its map ``p2p`` (n_T,; at the race's size), its
+            ``coverage`` and ``degrees``; align_search_kept: the index of the run kept (-1: the
+            search kept the map it started from).
     """
 
     p2p: np.ndarray
@@ -152,6 +160,8 @@ class Correspondence:
     align_polish: list = field(default_factory=list)
     align_polish_kept: int = 0
     align_turn: dict = field(default_factory=dict)
+    align_search: list = field(default_factory=list)
+    align_search_kept: int = -1
 
 
 def shape_coefficients(net, shape: PreparedShape, k: int, device, rotation: np.ndarray | None = None) -> torch.Tensor:
@@ -479,6 +489,24 @@ def _turn_race(race: list, alignment, source, target, settings: MatchSettings, m
         r["turned"] = result.align_turn["turned"]
 
 
+def _search(out: Correspondence, run, source, settings: MatchSettings) -> None:
+    """Hill-climb ``out.rotation`` by the coverage of race-size maps
+    (:func:`~diffumatch.align.search_rotation`, ``settings.align_search`` runs at most, turns of
+    ``settings.align_search_deg``); the best covering run's map replaces ``out``'s if it covers
+    more. ``run(k, rotation)`` makes search run k's map. Records ``out.align_search``."""
+    from .align import map_coverage, search_rotation
+
+    t0 = time.perf_counter()
+    kept, runs = search_rotation(out.rotation, map_coverage(source, out.p2p), run, source,
+                                 degrees=tuple(settings.align_search_deg), max_runs=settings.align_search)
+    out.align_search = [{"coverage": r["coverage"], "degrees": r["degrees"], "p2p": r["result"].p2p} for r in runs]
+    out.align_search_kept = kept
+    if kept >= 0:
+        best = runs[kept]["result"]
+        out.p2p, out.fmap, out.fmap_init, out.rotation = best.p2p, best.fmap, best.fmap_init, runs[kept]["rotation"]
+    out.timings["align_search"] = time.perf_counter() - t0
+
+
 def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignment, race_progress, progress,
                base: float, should_cancel) -> Correspondence:
     """The fast mode from the best of ``alignment.rotation`` and its runners-up
@@ -582,12 +610,25 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
     if s.align_turn_margin > 0 and not turn_each:
         _turn_check(out, source, target, race_settings, mixing_k, should_cancel,
                     kept=out.align_race[out.align_race_winner] if out.align_race else None)
+    # with a search, it has the bar from 0.3 to 0.5 of what the alignment left, the final ZoomOut the rest
+    final_from = 0.5 if s.align_search > 0 else 0.3
+    if s.align_search > 0:
+        search_settings = replace(race_settings, zoomout_samples=s.align_search_samples)
+
+        def search_run(k, R):
+            def report(stage, frac):
+                if progress:
+                    progress(f"searching the rotation, run {k}/{s.align_search}: {stage}",
+                             base + (1.0 - base) * (0.3 + 0.2 * (k - 1 + frac) / s.align_search))
+            return ini_zoomout(source, target, race_kind, search_settings, report, should_cancel, prior, R, A_t)
+
+        _search(out, search_run, source, s)
     if race_kind != kind:
         # the race only chose the rotation: the method's own map from there, whole; the
         # winner's race map becomes part of the race's cost
         def final_progress(stage, frac):
             if progress:
-                progress(stage, base + (1.0 - base) * (0.3 + 0.7 * frac))
+                progress(stage, base + (1.0 - base) * (final_from + (1.0 - final_from) * frac))
 
         final = ini_zoomout(source, target, kind, s, final_progress, should_cancel, prior, out.rotation, A_t)
         out.p2p, out.fmap, out.fmap_init, out.method = final.p2p, final.fmap, final.fmap_init, final.method
@@ -601,7 +642,7 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
         def zo_progress(i, n):
             check_cancel(should_cancel)
             if progress:
-                progress("zoomout", base + (1.0 - base) * (0.3 + 0.7 * i / n))
+                progress("zoomout", base + (1.0 - base) * (final_from + (1.0 - final_from) * i / n))
 
         C, p2p = refine_map(torch.as_tensor(out.fmap, device=s.device), source, target, s, zo_progress)
         out.fmap, out.p2p = C.cpu().numpy(), p2p.cpu().numpy().astype(np.int64)

@@ -231,6 +231,10 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
                                       **{key: _rounded_or_none(corr.align_turn[key])  # None: not judged
                                          for key in ("coverage", "kept_coverage", "mixing", "kept_mixing")},
                                       "error_x100": error_x100(corr.align_turn["p2p"])}} if corr.align_turn else {}),
+                   # per search run, its map's error (at the race's size, before the final ZoomOut)
+                   **({"align_search": [{"coverage": round(r["coverage"], 4), "degrees": r["degrees"],
+                                         "error_x100": error_x100(r["p2p"])} for r in corr.align_search],
+                       "align_search_kept": corr.align_search_kept} if corr.align_search else {}),
                    **probe,
                    "timings": {k: round(v, 4) for k, v in corr.timings.items()},
                    "pck": pck_curve(errs, PCK_THRESHOLDS).round(4).tolist()}
@@ -286,6 +290,11 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
     if turn_checked:  # pairs whose kept map was checked against its turned partner, and how often it gave way
         summary["align_turn_checked_pairs"] = len(turn_checked)
         summary["align_turned_pairs"] = int(sum(r["align_turn"]["turned"] for r in turn_checked))
+    searched = [r for r in records if "align_search" in r]
+    if searched:  # pairs whose kept rotation was searched, the search's runs, and how often it moved
+        summary["align_searched_pairs"] = len(searched)
+        summary["align_search_runs_per_pair"] = float(np.mean([len(r["align_search"]) for r in searched]))
+        summary["align_search_moved_pairs"] = int(sum(r["align_search_kept"] >= 0 for r in searched))
     if snap_keys:
         summary["snapshot_mean_error_x100"] = {k: float(np.mean([r["snapshots"][k] for r in records
                                                                  if k in r.get("snapshots", {})])) for k in snap_keys}
