@@ -88,7 +88,8 @@ class MatchSettings:
     # 3 rather than 2, rotated, learned mask: FAUST_r 4.53 against 4.77 (190), TOSCA_r 5.72 against 6.00 (40)
     align_polish_min_deg: float = 3.0  # stop polishing when a refit turns the source by less
     align_search: int = 24         # fast modes: at most this many runs hill-climb the kept rotation by coverage
-    # (align.search_rotation; 0: off)
+    # (align.search_rotation; 0: off); rotated, learned mask: FAUST_r 2.48 against 2.88 (190), SCAPE_a 7.25
+    # against 7.84 (40) (docs/BENCHMARKS.md, "Searching the kept rotation by coverage")
     align_search_deg: tuple = (20.0, 10.0)  # the search's turns, largest first
     align_search_samples: int = 2000  # the search's ZoomOuts run on this many target samples (0: every vertex)
     align_polish_full: int = 2     # full mode: the same refits through its final map, each a whole run (0: off);
@@ -370,7 +371,7 @@ def _run_and_race(source, target, method, settings: MatchSettings, prior, rotati
                 report = run_progress(k, n_slots, start=n_main + POLISH_FULL_SLOTS * (1.0 - 0.5 ** j),
                                       width=POLISH_FULL_SLOTS * 0.5 ** (j + 1))
             return zero_shot(source, target, settings, prior, report, should_cancel, R)
-    elif runners_up or (alignment is not None and settings.align_polish > 0):
+    elif runners_up or (alignment is not None and (settings.align_polish > 0 or settings.align_search > 0)):
         # each candidate's run, then its polish runs and its other networks' draws
         per_candidate = 1 + settings.align_polish + (settings.align_race_draws - 1 if runners_up else 0)
         slots = (1 + len(runners_up)) * per_candidate
@@ -540,7 +541,11 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
     map first may give way to its turned partner (:func:`_turn_race`, before the race is
     judged and overruled; with ``settings.align_turn_each`` off, or no race, only the kept map,
     at the end: :func:`_turn_check`); where a partner is kept, the result is that partner's
-    map refined on to ``k_final``, not a map :func:`ini_zoomout` gives from a rotation.
+    map refined on to ``k_final``, not a map :func:`ini_zoomout` gives from a rotation. With
+    ``settings.align_search`` > 0 the kept rotation is then hill-climbed by the coverage of
+    race-size maps (:func:`_search`), whose ZoomOuts run on ``settings.align_search_samples``
+    target samples; a map the search keeps is refined on to ``k_final`` like the race's (under
+    another race mask, the method's own map comes from the search's rotation).
     """
     from .align import POLISH_CRITERIA, best_judged, map_judge, maps_apart, mixing_overrule, race_runners_up
 
