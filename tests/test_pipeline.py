@@ -166,6 +166,20 @@ def test_match_cli(tmp_path):
     assert bad.returncode == 2 and "no such mesh file" in bad.stderr
 
 
+def test_search_options_reach_the_settings():
+    import argparse
+
+    from diffumatch.cli import _degrees_list, _settings, build_parser
+
+    args = build_parser().parse_args(["match", "a.off", "b.off", "-o", "m.npz", "--align-search", "6",
+                                      "--align-search-deg", "30,15", "--align-search-samples", "0"])
+    s = _settings(args)
+    assert (s.align_search, s.align_search_deg, s.align_search_samples) == (6, (30.0, 15.0), 0)
+    for bad in ("20,x", "0,10", ""):
+        with pytest.raises(argparse.ArgumentTypeError):
+            _degrees_list(bad)
+
+
 def test_faust_pair_spatial_nearest_matches_protocol_check():
     """A harness check on real data: one FAUST pair under spatial-nearest (skips without data)."""
     from diffumatch.bench.datasets import Dataset

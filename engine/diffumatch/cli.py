@@ -11,6 +11,17 @@ import time
 import numpy as np
 
 
+def _degrees_list(text: str) -> tuple:
+    """'20,10' -> (20.0, 10.0): positive angles, for ``--align-search-deg``."""
+    try:
+        degrees = tuple(float(d) for d in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated angles in degrees, e.g. 20,10, not '{text}'")
+    if not degrees or any(not 0.0 < d <= 180.0 for d in degrees):
+        raise argparse.ArgumentTypeError(f"angles must lie in (0, 180] degrees, not '{text}'")
+    return degrees
+
+
 def _settings(args):
     from .pipeline import MatchSettings
 
@@ -48,7 +59,7 @@ def _settings(args):
     if getattr(args, "align_search", None) is not None:
         s.align_search = args.align_search
     if getattr(args, "align_search_deg", None):
-        s.align_search_deg = tuple(float(d) for d in args.align_search_deg.split(","))
+        s.align_search_deg = args.align_search_deg
     if getattr(args, "align_search_samples", None) is not None:
         s.align_search_samples = args.align_search_samples
     if getattr(args, "align_fast_race", None) is not None:
@@ -365,7 +376,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="fast modes with --align auto: after the race, at most N runs hill-climb the kept "
                              "rotation by turns about the target's axes, keeping the map that covers the most of "
                              "the source (default %d; 0: off)" % MatchSettings.align_search)
-        sp.add_argument("--align-search-deg", default=None, metavar="D1,D2,...",
+        sp.add_argument("--align-search-deg", type=_degrees_list, default=None, metavar="D1,D2,...",
                         help="the search's turns in degrees, largest first (default %s)"
                              % ",".join("%g" % d for d in MatchSettings.align_search_deg))
         sp.add_argument("--align-search-samples", type=int, default=None, metavar="N",
