@@ -656,6 +656,12 @@ def test_the_fast_mode_searches_the_kept_rotation(small_creature):
         assert kept["coverage"] > on.align_race[on.align_race_winner]["coverage"]
     else:
         assert np.array_equal(on.p2p, off.p2p) and np.allclose(on.rotation, off.rotation)
+    # searching every raced run: each run records its search, and the race judges the searched maps
+    each = match(src, tgt, "ini-zoomout-resolvent", MatchSettings(**base, align_search=8, align_search_each=True))
+    assert len(each.align_race) >= 2 and all("search_kept" in r for r in each.align_race)
+    winner = each.align_race[each.align_race_winner]
+    assert winner["search_kept"] == each.align_search_kept and 6 <= len(each.align_search) <= 8
+    assert _angle_deg(each.rotation, R) < 12.0
 
 
 def test_polish_can_keep_the_most_rigid_run(small_creature):

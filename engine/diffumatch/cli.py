@@ -62,6 +62,8 @@ def _settings(args):
         s.align_search_deg = args.align_search_deg
     if getattr(args, "align_search_samples", None) is not None:
         s.align_search_samples = args.align_search_samples
+    if getattr(args, "align_search_each", None) is not None:
+        s.align_search_each = bool(args.align_search_each)
     if getattr(args, "align_fast_race", None) is not None:
         s.align_fast_race = args.align_fast_race
     if getattr(args, "align_race_draws", None) is not None:
@@ -382,6 +384,9 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--align-search-samples", type=int, default=None, metavar="N",
                         help="the search's ZoomOuts run on N target samples (0: every vertex; default %d)"
                              % MatchSettings.align_search_samples)
+        sp.add_argument("--align-search-each", type=int, default=None, choices=[0, 1],
+                        help="with the search and a race: 1 searches every raced rotation before the race is "
+                             "judged, 0 only the kept one (default %d)" % MatchSettings.align_search_each)
         sp.add_argument("--no-mirror-check", action="store_true",
                         help="keep a mirrored (orientation-reversing) map as the method returns it")
 

@@ -92,6 +92,8 @@ class MatchSettings:
     # against 7.84 (40) (docs/BENCHMARKS.md, "Searching the kept rotation by coverage")
     align_search_deg: tuple = (20.0, 10.0)  # the search's turns, largest first
     align_search_samples: int = 2000  # the search's ZoomOuts run on this many target samples (0: every vertex)
+    align_search_each: bool = False  # with a race: search every raced run's rotation before the race is judged,
+    # not only the kept one's (_race_fast)
     align_polish_full: int = 2     # full mode: the same refits through its final map, each a whole run (0: off);
     # with the race at 2, rotated: FAUST_r 1.62 (first 40), SCAPE_a 7.28 (40), TOSCA_r 2.91 (30)
     align_polish_full_min_deg: float = 10.0  # full mode's stop: turns of 3-8 degrees left its error within 0.1
@@ -424,6 +426,7 @@ def _record_race(out: Correspondence, race: list, winner: int) -> None:
                        "rigidity": r["rigidity"],
                        **({key: r[key] for key in ("mixing", "apart", "turned") if key in r}),
                        "polish_runs": max(len(r["result"].align_polish) - 1, 0),
+                       **({"search_kept": r["result"].align_search_kept} if r["result"].align_search else {}),
                        "draws": r.get("draws", []), "p2p": r["result"].p2p} for r in race]
     out.align_race_winner = winner
 
@@ -547,7 +550,8 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
     target samples; a map the search keeps is refined on to ``k_final`` like the race's (under
     another race mask, the method's own map comes from the search's rotation).
     """
-    from .align import POLISH_CRITERIA, best_judged, map_judge, maps_apart, mixing_overrule, race_runners_up
+    from .align import (POLISH_CRITERIA, best_judged, map_judge, map_judges, maps_apart, mixing_overrule,
+                        race_runners_up)
 
     s = settings
     race_kind = s.align_race_mask or kind
@@ -589,6 +593,22 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
             draws[k].append(judge(m.p2p))
         return out
 
+    # with a search, it has the bar from 0.3 to 0.5 of what the alignment left, the final ZoomOut the rest
+    final_from = 0.5 if s.align_search > 0 else 0.3
+    search_settings = replace(race_settings, zoomout_samples=s.align_search_samples)
+    search_each = bool(s.align_search > 0 and s.align_search_each and alignment.runners_up)
+
+    def search_runner(slot, n_slots):
+        """``run(k, R)`` for the search of slot ``slot`` of ``n_slots`` (one per searched run)."""
+        def search_run(k, R):
+            def report(stage, frac):
+                if progress:
+                    done = (slot * s.align_search + k - 1 + frac) / (n_slots * s.align_search)
+                    progress(f"searching the rotation, run {k}/{s.align_search}: {stage}",
+                             base + (1.0 - base) * (0.3 + 0.2 * done))
+            return ini_zoomout(source, target, race_kind, search_settings, report, should_cancel, prior, R, A_t)
+        return search_run
+
     t0 = time.perf_counter()
     out = polished_run(0, alignment.rotation)
     turn_each = bool(s.align_turn_margin > 0 and s.align_turn_each and alignment.runners_up)
@@ -601,6 +621,14 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
             r["draws"] = draws[k]
         if turn_each:  # each run's map may give way to its turned partner before the race is judged
             _turn_race(race, alignment, source, target, race_settings, mixing_k, should_cancel)
+            winner = best_judged(race, by)
+        if search_each:  # each run's rotation searched, and the run judged as its searched map
+            for k, r in enumerate(race):
+                _search(r["result"], search_runner(k, len(race)), source, s)
+                if r["result"].align_search_kept >= 0:
+                    r.update(map_judges(alignment, source, target, r["result"].p2p,
+                                        mixing_k if by == "mixing" or margin > 0 else None),
+                             rotation=r["result"].rotation)
             winner = best_judged(race, by)
         if n_draws > 1:  # judged by the mean over each candidate's draws
             winner = best_judged([{by: float(np.mean([r[by]] + r["draws"]))} for r in race], by)
@@ -615,19 +643,8 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
     if s.align_turn_margin > 0 and not turn_each:
         _turn_check(out, source, target, race_settings, mixing_k, should_cancel,
                     kept=out.align_race[out.align_race_winner] if out.align_race else None)
-    # with a search, it has the bar from 0.3 to 0.5 of what the alignment left, the final ZoomOut the rest
-    final_from = 0.5 if s.align_search > 0 else 0.3
-    if s.align_search > 0:
-        search_settings = replace(race_settings, zoomout_samples=s.align_search_samples)
-
-        def search_run(k, R):
-            def report(stage, frac):
-                if progress:
-                    progress(f"searching the rotation, run {k}/{s.align_search}: {stage}",
-                             base + (1.0 - base) * (0.3 + 0.2 * (k - 1 + frac) / s.align_search))
-            return ini_zoomout(source, target, race_kind, search_settings, report, should_cancel, prior, R, A_t)
-
-        _search(out, search_run, source, s)
+    if s.align_search > 0 and not search_each:
+        _search(out, search_runner(0, 1), source, s)
     if race_kind != kind:
         # the race only chose the rotation: the method's own map from there, whole; the
         # winner's race map becomes part of the race's cost

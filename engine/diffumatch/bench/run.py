@@ -216,6 +216,7 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
                                        **({key: round(r[key], 4) for key in ("mixing", "apart") if key in r}),
                                        **({"turned": r["turned"]} if "turned" in r else {}),
                                        "polish_runs": r["polish_runs"],
+                                       **({"search_kept": r["search_kept"]} if "search_kept" in r else {}),
                                        **({"draws": [round(v, 4) for v in r["draws"]]} if r.get("draws") else {}),
                                        "error_x100": error_x100(r["p2p"])}
                                       for r in corr.align_race],
