@@ -22,6 +22,14 @@ def _degrees_list(text: str) -> tuple:
     return degrees
 
 
+ALIGN_OPTIONS = ("align_race_ratio", "align_race_by", "align_fast_race_by", "align_race_mixing_margin",
+                 "align_race_mixing_step", "align_race_mixing_apart", "align_turn_margin",
+                 "align_turn_coverage_gap", "align_turn_each", "align_turn_samples", "align_search",
+                 "align_search_deg", "align_search_samples", "align_search_each", "align_fast_race",
+                 "align_race_draws", "align_race_mask", "align_polish", "align_polish_full",
+                 "align_polish_full_min_deg")  # the --align-* options, as settings names
+
+
 def _settings(args):
     from .pipeline import MatchSettings
 
@@ -36,46 +44,10 @@ def _settings(args):
         s.prior_path = args.prior
     s.align = args.align
     s.mirror_check = not getattr(args, "no_mirror_check", False)
-    if getattr(args, "align_race_ratio", None) is not None:
-        s.align_race_ratio = args.align_race_ratio
-    if getattr(args, "align_race_by", None):
-        s.align_race_by = args.align_race_by
-    if getattr(args, "align_fast_race_by", None):
-        s.align_fast_race_by = args.align_fast_race_by
-    if getattr(args, "align_race_mixing_margin", None) is not None:
-        s.align_race_mixing_margin = args.align_race_mixing_margin
-    if getattr(args, "align_race_mixing_step", None) is not None:
-        s.align_race_mixing_step = args.align_race_mixing_step
-    if getattr(args, "align_race_mixing_apart", None) is not None:
-        s.align_race_mixing_apart = args.align_race_mixing_apart
-    if getattr(args, "align_turn_margin", None) is not None:
-        s.align_turn_margin = args.align_turn_margin
-    if getattr(args, "align_turn_coverage_gap", None) is not None:
-        s.align_turn_coverage_gap = args.align_turn_coverage_gap
-    if getattr(args, "align_turn_each", None) is not None:
-        s.align_turn_each = bool(args.align_turn_each)
-    if getattr(args, "align_turn_samples", None) is not None:
-        s.align_turn_samples = args.align_turn_samples
-    if getattr(args, "align_search", None) is not None:
-        s.align_search = args.align_search
-    if getattr(args, "align_search_deg", None):
-        s.align_search_deg = args.align_search_deg
-    if getattr(args, "align_search_samples", None) is not None:
-        s.align_search_samples = args.align_search_samples
-    if getattr(args, "align_search_each", None) is not None:
-        s.align_search_each = bool(args.align_search_each)
-    if getattr(args, "align_fast_race", None) is not None:
-        s.align_fast_race = args.align_fast_race
-    if getattr(args, "align_race_draws", None) is not None:
-        s.align_race_draws = args.align_race_draws
-    if getattr(args, "align_race_mask", None) is not None:
-        s.align_race_mask = args.align_race_mask
-    if getattr(args, "align_polish", None) is not None:
-        s.align_polish = args.align_polish
-    if getattr(args, "align_polish_full", None) is not None:
-        s.align_polish_full = args.align_polish_full
-    if getattr(args, "align_polish_full_min_deg", None) is not None:
-        s.align_polish_full_min_deg = args.align_polish_full_min_deg
+    for name in ALIGN_OPTIONS:  # each given --align-* option sets its same-named setting
+        value = getattr(args, name, None)
+        if value is not None:
+            setattr(s, name, bool(value) if isinstance(getattr(s, name), bool) else value)
     if getattr(args, "mask_estimator", None):
         s.mask_estimator = args.mask_estimator
     for item in getattr(args, "zs", None) or []:
