@@ -404,6 +404,11 @@ def _run_and_race(source, target, method, settings: MatchSettings, prior, rotati
     return out
 
 
+def _adopt(out: Correspondence, result: Correspondence, rotation: np.ndarray) -> None:
+    """``out`` takes the map of another run, ``result``, and the source ``rotation`` it ran from."""
+    out.p2p, out.fmap, out.fmap_init, out.rotation = result.p2p, result.fmap, result.fmap_init, rotation
+
+
 def _polish(out: Correspondence, run, source, target, rounds: int, min_deg: float, keep_by: str) -> None:
     """Refit ``out.rotation`` through its own map and re-run (:func:`~diffumatch.align.polish_rotation`);
     the kept run's map and rotation replace ``out``'s, which keeps its other records."""
@@ -416,8 +421,7 @@ def _polish(out: Correspondence, run, source, target, rounds: int, min_deg: floa
     out.align_polish = [{"coverage": r["coverage"], "rigidity": r["rigidity"], "turn_deg": r["turn_deg"],
                          "p2p": r["result"].p2p} for r in polish]
     out.align_polish_kept = kept
-    best = polish[kept]["result"]
-    out.p2p, out.fmap, out.fmap_init, out.rotation = best.p2p, best.fmap, best.fmap_init, polish[kept]["rotation"]
+    _adopt(out, polish[kept]["result"], polish[kept]["rotation"])
     out.timings["align_polish"] = time.perf_counter() - t0
 
 
@@ -506,8 +510,7 @@ def _search(out: Correspondence, run, source, settings: MatchSettings) -> None:
     out.align_search = [{"coverage": r["coverage"], "degrees": r["degrees"], "p2p": r["result"].p2p} for r in runs]
     out.align_search_kept = kept
     if kept >= 0:
-        best = runs[kept]["result"]
-        out.p2p, out.fmap, out.fmap_init, out.rotation = best.p2p, best.fmap, best.fmap_init, runs[kept]["rotation"]
+        _adopt(out, runs[kept]["result"], runs[kept]["rotation"])
     out.timings["align_search"] = time.perf_counter() - t0
 
 
