@@ -664,6 +664,29 @@ def test_the_fast_mode_searches_the_kept_rotation(small_creature):
     assert _angle_deg(each.rotation, R) < 12.0
 
 
+def test_the_race_can_run_on_target_samples(small_creature, monkeypatch):
+    from diffumatch import pipeline
+    from diffumatch.pipeline import MatchSettings, match
+
+    src, tgt, R = _rotated_elongated_pair(small_creature)
+    calls, ini_zoomout = [], pipeline.ini_zoomout
+
+    def spy(source, target, kind, settings, *args, **kwargs):
+        calls.append((settings.k_final, settings.zoomout_samples))
+        return ini_zoomout(source, target, kind, settings, *args, **kwargs)
+
+    monkeypatch.setattr(pipeline, "ini_zoomout", spy)
+    base = dict(align="auto", k_final=50, align_race_k=40, align_search=0)
+    sampled = match(src, tgt, "ini-zoomout-resolvent", MatchSettings(**base, align_race_samples=300))
+    # every race and polish run is a race-size map on the samples; the final map covers every vertex
+    assert len(calls) >= 2 and set(calls) == {(40, 300)}
+    assert sampled.p2p.shape == (tgt.n_verts,) and sampled.fmap.shape == (50, 50)
+    assert _angle_deg(sampled.rotation, R) < 12.0
+    calls.clear()
+    match(src, tgt, "ini-zoomout-resolvent", MatchSettings(**base))
+    assert set(calls) == {(40, 0)}
+
+
 def test_polish_can_keep_the_most_rigid_run(small_creature):
     from diffumatch.pipeline import MatchSettings, ini_zoomout
 

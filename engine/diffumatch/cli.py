@@ -23,7 +23,7 @@ def _degrees_list(text: str) -> tuple:
 
 
 ALIGN_OPTIONS = ("align_race_ratio", "align_race_by", "align_fast_race_by", "align_race_mixing_margin",
-                 "align_race_mixing_step", "align_race_mixing_apart", "align_turn_margin",
+                 "align_race_mixing_step", "align_race_mixing_apart", "align_race_samples", "align_turn_margin",
                  "align_turn_coverage_gap", "align_turn_each", "align_turn_samples", "align_search",
                  "align_search_deg", "align_search_samples", "align_search_each", "align_fast_race",
                  "align_race_draws", "align_race_mask", "align_polish", "align_polish_full",
@@ -346,6 +346,9 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--align-turn-samples", type=int, default=None, metavar="N",
                         help="with the turn check: the partner's ZoomOuts run on N target samples (0: every vertex; "
                              "default %d)" % MatchSettings.align_turn_samples)
+        sp.add_argument("--align-race-samples", type=int, default=None, metavar="N",
+                        help="fast modes: the race's and polish's ZoomOuts run on N target samples (0: every vertex; "
+                             "default %d)" % MatchSettings.align_race_samples)
         sp.add_argument("--align-search", type=int, default=None, metavar="N",
                         help="fast modes with --align auto: after the race, at most N runs hill-climb the kept "
                              "rotation by turns about the target's axes, keeping the map that covers the most of "

@@ -63,6 +63,8 @@ class MatchSettings:
     # "rigidity" helps on people and loses on TOSCA_r's cats (docs/BENCHMARKS.md, "Polishing every candidate")
     align_fast_race: int = 3       # fast modes: the best this many refined candidates race (1: off)
     align_race_k: int = 60         # fast modes: the race compares maps refined to this size
+    align_race_samples: int = 0    # fast modes: the race's and polish's ZoomOuts run on this many target samples
+    # (0: every vertex); their final point maps, which the judges and refits read, still cover every vertex
     align_race_draws: int = 1      # fast modes: judge each raced candidate by the mean over its polished map and
     # the maps of networks of this many - 1 further seeds from its polished rotation (_race_fast)
     align_race_mixing_margin: float = 0.01  # fast modes, > 0: the race's pick gives way to a candidate whose map,
@@ -561,7 +563,7 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
     t0 = time.perf_counter()
     A_t = target_descriptor_coefficients(target, s)
     t_target = time.perf_counter() - t0
-    race_settings = replace(s, k_final=min(s.k_final, s.align_race_k))
+    race_settings = replace(s, k_final=min(s.k_final, s.align_race_k), zoomout_samples=s.align_race_samples)
 
     def run(k, j, R):
         """Candidate k's run j (0: its first, then its polish rounds) from R."""
