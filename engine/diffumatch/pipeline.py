@@ -93,7 +93,9 @@ class MatchSettings:
     # (align.search_rotation; 0: off); rotated, learned mask: FAUST_r 2.48 against 2.88 (190), SCAPE_a 7.25
     # against 7.84 (40) (docs/BENCHMARKS.md, "Searching the kept rotation by coverage")
     align_search_deg: tuple = (20.0, 10.0)  # the search's turns, largest first
-    align_search_samples: int = 2000  # the search's ZoomOuts run on this many target samples (0: every vertex)
+    align_search_samples: int = 1000  # the search's ZoomOuts run on this many target samples (0: every vertex);
+    # 1000 rather than 2000, rotated, learned mask: FAUST_r 2.47 against 2.48 (190) at 12.62 s a match against
+    # 16.75 s, TOSCA_r 4.46 against 4.48 (182), SCAPE_a 7.23 against 7.25 (40)
     align_search_each: bool = False  # with a race: search every raced run's rotation before the race is judged,
     # not only the kept one's (_race_fast)
     align_polish_full: int = 2     # full mode: the same refits through its final map, each a whole run (0: off);
