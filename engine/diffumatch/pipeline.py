@@ -524,7 +524,8 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
     (``race_progress(k, j)``: the progress callback of candidate k's run j).
 
     Each candidate's fast-mode map is refined by the settings' ZoomOut only to
-    ``settings.align_race_k``; the target's descriptors are computed once. With
+    ``settings.align_race_k`` (its intermediate point maps on ``settings.align_race_samples``
+    target samples, if > 0); the target's descriptors are computed once. With
     ``settings.align_polish`` > 0 each candidate's rotation is first refitted through its own
     map (:func:`~diffumatch.align.polish_rotation`, maps of the race's size): a right
     candidate left tilted by the cheap maps gives a rough map that a clean front/back swap
@@ -532,7 +533,7 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
     (:func:`~diffumatch.align.race_runners_up`, judged by ``settings.align_fast_race_by``),
     and the winner's ZoomOut goes on to ``k_final``. ZoomOut's schedule does not depend on
     where it ends, so the result is the method's map from the winning rotation, as
-    :func:`ini_zoomout` from that rotation gives it. With ``settings.align_race_draws`` = n > 1,
+    :func:`ini_zoomout` from that rotation gives it (without race samples). With ``settings.align_race_draws`` = n > 1,
     each polished candidate also gets maps from the random networks of the next n - 1 seeds
     at its polished rotation, and the race judges the mean over its n maps: one network's map
     of a candidate is one draw, and a right candidate's draw can be rougher than a person's
