@@ -633,6 +633,9 @@ def test_the_search_climbs_to_the_best_covering_rotation(small_creature):
     assert kept >= 0 and _angle_deg(runs[kept]["rotation"], R) < 1e-6  # two 20-degree turns about -y
     assert runs[kept]["coverage"] == max(r["coverage"] for r in runs)
     assert {r["degrees"] for r in runs} == {20.0, 10.0}  # after the 20-degree steps stop helping, the 10s try
+    # no rotation is run twice: after a move the turn straight back is skipped
+    tried = [start] + [r["rotation"] for r in runs]
+    assert min(_angle_deg(a, b) for i, a in enumerate(tried) for b in tried[:i]) > 1.0
     # from the best rotation itself nothing covers more: the start is kept, within the budget
     calls.clear()
     kept, runs = search_rotation(R, map_coverage(src, run(0, R).p2p), run, src, degrees=(20.0, 10.0), max_runs=8)

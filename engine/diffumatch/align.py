@@ -526,7 +526,9 @@ def search_rotation(rotation: np.ndarray, coverage: float, run, source: Prepared
     Each step turns the best rotation so far by ``degrees[i]`` about each of the target
     frame's six axis directions (:data:`SEARCH_AXES`), runs the method from each, and moves
     to the best covering one if it covers more than the best so far; when none does, the
-    next, smaller angle of ``degrees`` is tried. At most ``max_runs`` runs in all.
+    next, smaller angle of ``degrees`` is tried. After a move, the turn straight back (the
+    opposite direction, same angle) is skipped: it is the rotation the step came from, whose
+    map was run and covers less. At most ``max_runs`` runs in all.
 
     Why not the rigid refits of :func:`polish_rotation` alone: between two poses of a figure
     the rotation whose map is best is not the rigid fit through the map. On FAUST_r 087 -> 098
@@ -542,19 +544,22 @@ def search_rotation(rotation: np.ndarray, coverage: float, run, source: Prepared
         run: ``run(k, rotation) -> result`` (``p2p`` (n_T,) attribute), for search run k = 1, 2, ...
     Returns:
         (kept, runs): the index of the best covering run (-1: none covered more than the
-        start), and per run a dict with its ``rotation``, ``result``, ``coverage`` and
-        ``degrees`` (the step's angle).
+        start), and per run a dict with its ``rotation``, ``result``, ``coverage``, ``degrees``
+        (the step's angle) and ``axis`` (its row of :data:`SEARCH_AXES`).
     """
     runs, best, best_coverage = [], -1, coverage
+    n_axes = len(SEARCH_AXES)
     for deg in degrees:
         while len(runs) < max_runs:
             start = runs[best]["rotation"] if best >= 0 else rotation
+            # the turn back to where the last move came from: rows i and i + 3 are opposite axes
+            back = (runs[best]["axis"] + n_axes // 2) % n_axes if best >= 0 and runs[best]["degrees"] == deg else -1
             step = []
-            for axis in SEARCH_AXES[:max_runs - len(runs)]:
-                R = axis_turn(axis, deg) @ start
+            for i in [i for i in range(n_axes) if i != back][:max_runs - len(runs)]:
+                R = axis_turn(SEARCH_AXES[i], deg) @ start
                 result = run(len(runs) + 1, R)
                 runs.append({"rotation": R, "result": result, "coverage": map_coverage(source, result.p2p),
-                             "degrees": float(deg)})
+                             "degrees": float(deg), "axis": i})
                 step.append(len(runs) - 1)
             top = max(step, key=lambda i: runs[i]["coverage"])
             if runs[top]["coverage"] <= best_coverage:
