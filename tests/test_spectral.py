@@ -69,3 +69,22 @@ def test_non_manifold_mesh_with_loose_parts(tmp_path):
     s = prepare_shape(v, f, k=30, cache_dir=str(tmp_path))
     assert np.isfinite(s.evecs).all() and np.isfinite(s.evals).all()
     assert (s.evals[:2] < 1e-4).all()  # at least two components -> two ~zero eigenvalues
+
+
+def test_coarse_copy_keeps_the_frame_and_its_basis_matches_its_own(creature, tmp_path):
+    from diffumatch.spectral import coarse_copy, eigenbasis
+
+    s = prepare_shape(*creature, k=120, cache_dir=str(tmp_path))
+    c = coarse_copy(s, 800)
+    assert 700 <= c.n_verts <= 900 and c.evecs.shape == (c.n_verts, 120)
+    assert coarse_copy(s, s.n_verts) is s and coarse_copy(s, 800) is c  # memoised
+    # the parent's normalised frame, not a new one: the same centre and size
+    assert np.allclose(c.mass @ c.verts / c.area, 0.0, atol=2e-3) and abs(c.area - 1.0) < 0.02
+    gram = c.evecs.T @ (c.mass[:, None] * c.evecs)
+    assert np.allclose(gram, np.eye(120), atol=1e-8)
+    # the Ritz basis against the copy's own decomposition: the low eigenvalues within 2 %, and
+    # each of its first 60 eigenfunctions inside the span of the copy's own first 70
+    evals, evecs = eigenbasis(c.stiffness, c.mass, 120)
+    assert np.allclose(c.evals[1:60], evals[1:60], rtol=0.02)
+    captured = np.linalg.norm(evecs[:, :70].T @ (c.mass[:, None] * c.evecs[:, :60]), axis=0)
+    assert captured.min() > 0.98

@@ -130,6 +130,22 @@ def midpoint_subdivision(verts: np.ndarray, faces: np.ndarray) -> tuple[np.ndarr
     return np.concatenate([verts, verts[uniq].mean(axis=1)]), new_f
 
 
+def decimate(verts: np.ndarray, faces: np.ndarray, n_target_verts: int) -> tuple[np.ndarray, np.ndarray]:
+    """Quadric-error decimation to about ``n_target_verts`` vertices (copies; inputs untouched).
+
+    Uses fast-simplification (Garland-Heckbert quadrics with a fast edge-collapse
+    scheduler). Returns (verts (k, 3) float64, faces (f, 3) int64).
+    """
+    import fast_simplification
+
+    verts = np.ascontiguousarray(verts, dtype=np.float64).copy()
+    faces = np.ascontiguousarray(faces, dtype=np.int64).copy()
+    # closed surfaces have about twice as many triangles as vertices (Euler)
+    target_faces = int(min(faces.shape[0], max(8, 2 * n_target_verts)))
+    pv, pf = fast_simplification.simplify(verts, faces, target_count=target_faces)
+    return np.asarray(pv, dtype=np.float64), np.asarray(pf, dtype=np.int64)
+
+
 def clean_mesh(verts, faces, *, normalise: bool = True, area_eps: float = 1e-12) -> CleanMesh:
     """Validate, triangulate and clean a mesh; optionally centre and scale to unit area.
 

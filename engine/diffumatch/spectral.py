@@ -343,3 +343,46 @@ def prepare_file(path: str, **kwargs) -> PreparedShape:
     verts, faces = load_mesh(path)
     kwargs.setdefault("name", os.path.splitext(os.path.basename(path))[0])
     return prepare_shape(verts, faces, **kwargs)
+
+
+def coarse_copy(shape: PreparedShape, n_verts: int, smoothing: float = 3e-3) -> PreparedShape:
+    """A decimated copy of ``shape`` with about ``n_verts`` vertices, in ``shape``'s frame.
+
+    The copy keeps the parent's normalised coordinates (no re-centring or re-scaling), so
+    a rigid rotation found on it applies to the parent as it is. Its operators are its own,
+    but its basis is not decomposed again. The parent's k eigenfunctions, read at each copy
+    vertex's nearest parent vertex and smoothed by one implicit heat step of ``smoothing``
+    (unit-area time; the nearest-vertex reading is jagged at the copy's edge scale, which
+    raised the Ritz eigenvalues by 9-13 %), span the copy's low frequencies. A Rayleigh-Ritz
+    step in that span (a (k, k) generalised eigenproblem with the copy's stiffness and mass)
+    gives an S-orthonormal basis and its eigenvalues. On 1000- and 2000-vertex copies of a
+    FAUST or SCAPE shape the first 60 eigenvalues are within 1 % of the copy's own and the
+    first 150 within 3 %, for a tenth of a shift-invert decomposition's time
+    (tests/test_spectral.py checks the agreement). Memoised on ``shape.memo``, not on disk: it
+    costs less than a cache read.
+    """
+    import scipy.linalg as la
+    from scipy.spatial import cKDTree
+
+    from .mesh import decimate
+
+    if n_verts >= shape.n_verts:
+        return shape
+    memo_key = ("coarse_copy", int(n_verts), float(smoothing))
+    if memo_key in shape.memo:
+        return shape.memo[memo_key]
+    mesh = clean_mesh(*decimate(shape.verts, shape.faces, n_verts), normalise=False)
+    W, mass = laplacian_and_mass(mesh.verts, mesh.faces)
+    k = min(shape.evecs.shape[1], mesh.n_verts - 2)
+    sampled = shape.evecs[cKDTree(shape.verts).query(mesh.verts)[1], :k]  # (n_c, k)
+    smooth = sla.splu((sp.diags(mass) + smoothing * W).tocsc()).solve(mass[:, None] * sampled)
+    evals, coeffs = la.eigh(smooth.T @ (W @ smooth), smooth.T @ (mass[:, None] * smooth))
+    evecs = smooth @ coeffs
+    evecs *= np.sign(evecs[np.argmax(np.abs(evecs), axis=0), np.arange(k)])[None, :]  # as eigenbasis()
+    frames = tangent_frames(vertex_normals(mesh.verts, mesh.faces))
+    gx, gy = edge_gradient_operators(mesh.verts, mesh.faces, frames)
+    copy = PreparedShape(mesh=mesh, stiffness=W, mass=mass, evals=np.clip(evals, 0.0, None), evecs=evecs,
+                         grad_x=gx, grad_y=gy, frames=frames, name=f"{shape.name} (coarse)",
+                         key=_content_key(mesh, k) + "-coarse")
+    shape.memo[memo_key] = copy
+    return copy

@@ -244,7 +244,7 @@ def precise_part(data_dir: str, n_shapes: int, cache_dir=None, log=print) -> dic
     axiomatic match; distances are on the unit-area source (x100).
     """
     from ..mesh import mean_edge_length, midpoint_subdivision
-    from ..outputs.proxy import decimate
+    from ..mesh import decimate
     from .datasets import Dataset
 
     ds = Dataset.from_folder(data_dir)

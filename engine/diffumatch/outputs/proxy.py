@@ -27,7 +27,7 @@ from typing import Callable
 
 import numpy as np
 
-from ..mesh import CleanMesh, clean_mesh, mean_edge_length
+from ..mesh import CleanMesh, clean_mesh, decimate, mean_edge_length
 from ..pipeline import Correspondence, MatchSettings, check_cancel, match
 from ..spectral import PreparedShape, prepare_shape
 from .precise import PreciseMap, from_vertex_map, precise_map, project_to_surface
@@ -74,22 +74,6 @@ class LargeMatch:
     def p2p_clean(self) -> np.ndarray:
         """(n_T_clean,) clean target vertex -> clean source vertex."""
         return self.precise.vertex_map()
-
-
-def decimate(verts: np.ndarray, faces: np.ndarray, n_target_verts: int) -> tuple[np.ndarray, np.ndarray]:
-    """Quadric-error decimation to about ``n_target_verts`` vertices (copies; inputs untouched).
-
-    Uses fast-simplification (Garland-Heckbert quadrics with a fast edge-collapse
-    scheduler). Returns (verts (k, 3) float64, faces (f, 3) int64).
-    """
-    import fast_simplification
-
-    verts = np.ascontiguousarray(verts, dtype=np.float64).copy()
-    faces = np.ascontiguousarray(faces, dtype=np.int64).copy()
-    # closed surfaces have about twice as many triangles as vertices (Euler)
-    target_faces = int(min(faces.shape[0], max(8, 2 * n_target_verts)))
-    pv, pf = fast_simplification.simplify(verts, faces, target_count=target_faces)
-    return np.asarray(pv, dtype=np.float64), np.asarray(pf, dtype=np.int64)
 
 
 def _proxy(verts, faces, budget: int, name: str, cache_dir) -> tuple[CleanMesh, PreparedShape, bool]:
