@@ -667,6 +667,34 @@ def test_the_fast_mode_searches_the_kept_rotation(small_creature):
     assert _angle_deg(each.rotation, R) < 12.0
 
 
+def test_the_alignment_can_run_on_coarse_copies(creature, monkeypatch):
+    from diffumatch import pipeline
+    from diffumatch.pipeline import MatchSettings, match
+
+    v, f = _elongated(creature)
+    R = Rotation.from_euler("xyz", [50, -120, 25], degrees=True).as_matrix()
+    src, tgt = prepare_shape(v, f, k=60), prepare_shape(v @ R.T, f, k=60)
+    sizes, ini_zoomout = [], pipeline.ini_zoomout
+
+    def spy(source, target, *args, **kwargs):
+        sizes.append((source.n_verts, target.n_verts))
+        return ini_zoomout(source, target, *args, **kwargs)
+
+    monkeypatch.setattr(pipeline, "ini_zoomout", spy)
+    base = dict(align="auto", k_final=50, align_race_k=40, align_search=4, align_search_samples=0)
+    out = match(src, tgt, "ini-zoomout-resolvent", MatchSettings(**base, align_proxy=600))
+    assert _angle_deg(out.rotation, R) < 12.0 and out.p2p.shape == (tgt.n_verts,)
+    # every run of the alignment is on the copies, and the shapes get one map, from its rotation
+    assert len(sizes) > 3 and sizes[-1] == (src.n_verts, tgt.n_verts)
+    assert all(max(n) <= 700 for n in sizes[:-1])
+    assert max(out.align_proxy["verts"]) <= 700 and 1 <= out.align_proxy["search_runs"] <= 4
+    assert out.align_race == [] and out.align_search == [] and out.timings["align"] > 0
+    # shapes within the budget are aligned on themselves
+    sizes.clear()
+    whole = match(src, tgt, "ini-zoomout-resolvent", MatchSettings(**base, align_proxy=src.n_verts))
+    assert whole.align_proxy == {} and whole.align_search and all(n == sizes[0] for n in sizes)
+
+
 def test_the_race_can_run_on_target_samples(small_creature, monkeypatch):
     from diffumatch import pipeline
     from diffumatch.pipeline import MatchSettings, match

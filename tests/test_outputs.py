@@ -1,5 +1,6 @@
 """Correspondence outputs (issue 4): precise maps, transfers, seam-aware UVs, ARAP, proxy + lift."""
 import numpy as np
+from scipy.spatial import cKDTree
 from conftest import data_dir
 
 from diffumatch import prepare_shape
@@ -73,7 +74,7 @@ def test_precise_map_on_a_match_lands_near_the_vertex_map():
 
 def test_precise_map_lands_closer_than_the_vertex_map_on_a_resampled_copy(small_creature):
     from diffumatch import match
-    from diffumatch.outputs.proxy import decimate
+    from diffumatch.mesh import decimate
 
     S = prepare_shape(*small_creature)
     t_in, t_f = decimate(*midpoint_subdivision(S.verts, S.faces), S.n_verts)
@@ -82,7 +83,11 @@ def test_precise_map_lands_closer_than_the_vertex_map_on_a_resampled_copy(small_
     corr = match(S, T)
     err_vertex = np.linalg.norm(S.verts[corr.p2p] - truth, axis=1)
     err_precise = np.linalg.norm(precise_map(S, T, corr.fmap).points(S.verts) - truth, axis=1)
-    assert np.median(err_precise) < 0.8 * np.median(err_vertex)
+    # the decimation keeps some of the source's own vertices (about 40 %), where a vertex map can be
+    # exact; the claim is about the points it moved, which lie between the source's vertices
+    moved = cKDTree(S.verts).query(truth)[0] > 1e-6
+    assert moved.mean() > 0.3
+    assert np.median(err_precise[moved]) < 0.8 * np.median(err_vertex[moved])
 
 
 # ------------------------------------------------------------------- transfers

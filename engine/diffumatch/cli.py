@@ -27,7 +27,7 @@ ALIGN_OPTIONS = ("align_race_ratio", "align_race_by", "align_fast_race_by", "ali
                  "align_turn_coverage_gap", "align_turn_each", "align_turn_samples", "align_search",
                  "align_search_deg", "align_search_samples", "align_search_each", "align_fast_race",
                  "align_race_draws", "align_race_mask", "align_polish", "align_polish_full",
-                 "align_polish_full_min_deg")  # the --align-* options, as settings names
+                 "align_polish_full_min_deg", "align_proxy")  # the --align-* options, as settings names
 
 
 def _settings(args):
@@ -362,6 +362,10 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--align-search-each", type=int, default=None, choices=[0, 1],
                         help="with the search and a race: 1 searches every raced rotation before the race is "
                              "judged, 0 only the kept one (default %d)" % MatchSettings.align_search_each)
+        sp.add_argument("--align-proxy", type=int, default=None, metavar="N",
+                        help="fast modes with --align auto: run the alignment on coarse copies of at most N "
+                             "vertices, then match the shapes once from its rotation (0: on the shapes; "
+                             "default %d)" % MatchSettings.align_proxy)
         sp.add_argument("--no-mirror-check", action="store_true",
                         help="keep a mirrored (orientation-reversing) map as the method returns it")
 

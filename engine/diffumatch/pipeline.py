@@ -21,7 +21,7 @@ import torch
 
 from . import fmaps
 from .diffusionnet import FeatureNetSettings, xyz_features
-from .spectral import PreparedShape
+from .spectral import PreparedShape, coarse_copy
 
 
 class Cancelled(RuntimeError):
@@ -98,6 +98,9 @@ class MatchSettings:
     # 16.75 s, TOSCA_r 4.46 against 4.48 (182), SCAPE_a 7.23 against 7.25 (40)
     align_search_each: bool = False  # with a race: search every raced run's rotation before the race is judged,
     # not only the kept one's (_race_fast)
+    align_proxy: int = 0           # fast modes, > 0: the alignment (candidates, race, polish, turn checks, search)
+    # runs on coarse copies of at most this many vertices (spectral.coarse_copy), and the shapes themselves get
+    # one map, from the rotation it found (_align_on_proxies); 0: on the shapes themselves
     align_polish_full: int = 2     # full mode: the same refits through its final map, each a whole run (0: off);
     # with the race at 2, rotated: FAUST_r 1.62 (first 40), SCAPE_a 7.28 (40), TOSCA_r 2.91 (30)
     align_polish_full_min_deg: float = 10.0  # full mode's stop: turns of 3-8 degrees left its error within 0.1
@@ -151,6 +154,11 @@ class Correspondence:
             :func:`_search`): per search run its map ``p2p`` (n_T,; at the race's size), its
             ``coverage`` and ``degrees``; align_search_kept: the index of the run kept (-1: the
             search kept the map it started from).
+        align_proxy: with ``MatchSettings.align_proxy`` (:func:`_align_on_proxies`): the coarse
+            copies' ``verts`` (source, target), the coarse alignment's ``race_runs``,
+            ``polish_runs`` and ``search_runs`` and whether its race, turn check and search
+            changed the rotation (``race_changed``, ``turned``, ``search_moved``). The other
+            ``align_*`` records stay empty: their maps live on the copies.
     """
 
     p2p: np.ndarray
@@ -169,6 +177,7 @@ class Correspondence:
     align_turn: dict = field(default_factory=dict)
     align_search: list = field(default_factory=list)
     align_search_kept: int = -1
+    align_proxy: dict = field(default_factory=dict)
 
 
 def shape_coefficients(net, shape: PreparedShape, k: int, device, rotation: np.ndarray | None = None) -> torch.Tensor:
@@ -680,6 +689,45 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
     return out
 
 
+PROXY_SHARE = 0.8  # with coarse alignment: its share of the progress bar; the shapes' own map has the rest
+
+
+def _scaled_progress(progress: ProgressFn | None, start: float, end: float) -> ProgressFn | None:
+    """``progress`` with its fractions mapped onto [start, end]."""
+    if progress is None:
+        return None
+    return lambda stage, frac: progress(stage, start + (end - start) * frac)
+
+
+def _align_on_proxies(source: PreparedShape, target: PreparedShape, method: str, settings: MatchSettings, prior,
+                      progress: ProgressFn | None, should_cancel) -> tuple[np.ndarray, dict]:
+    """The fast mode's whole alignment on coarse copies of the shapes
+    (:func:`~diffumatch.spectral.coarse_copy`, at most ``settings.align_proxy`` vertices).
+
+    Every run of the alignment (cheap candidate maps, race, polish, turn checks, search) costs
+    about in proportion to the vertex count: the feature net runs on every vertex, and the
+    nearest-neighbour searches of ZoomOut and the judges read every source vertex. A rigid
+    rotation does not need the full resolution to be found, and the copies share the shapes'
+    frames, so the rotation found on them is the shapes' rotation. Returns it, (3, 3), and
+    the record :attr:`Correspondence.align_proxy`.
+    """
+    coarse_source = coarse_copy(source, settings.align_proxy)
+    coarse_target = coarse_copy(target, settings.align_proxy)
+    check_cancel(should_cancel)
+    coarse_progress = None if progress is None else (
+        lambda stage, frac: progress(f"aligning on coarse copies: {stage}", PROXY_SHARE * frac))
+    coarse = match(coarse_source, coarse_target, method, replace(settings, align_proxy=0, mirror_check=False),
+                   coarse_progress, should_cancel, prior)
+    record = {"verts": (coarse_source.n_verts, coarse_target.n_verts),
+              "race_runs": len(coarse.align_race), "race_changed": bool(coarse.align_race_winner != 0),
+              "polish_runs": sum(r["polish_runs"] for r in coarse.align_race) if coarse.align_race
+              else max(len(coarse.align_polish) - 1, 0),
+              "turned": bool(coarse.align_turn.get("turned", False)),
+              "search_runs": len(coarse.align_search), "search_moved": bool(coarse.align_search_kept >= 0),
+              "timings": {key: round(v, 4) for key, v in coarse.timings.items()}}
+    return coarse.rotation, record
+
+
 def match(source: PreparedShape, target: PreparedShape, method: str = "ini-zoomout-resolvent",
           settings: MatchSettings | None = None, progress: ProgressFn | None = None,
           should_cancel: Callable[[], bool] | None = None, prior=None,
@@ -714,8 +762,15 @@ def match(source: PreparedShape, target: PreparedShape, method: str = "ini-zoomo
             raise ValueError(f"align must be 'auto' or 'none', not '{settings.align}'")
         if settings.align_race_mask and settings.align_race_mask not in MASK_KINDS:
             raise ValueError(f"race mask must be one of {', '.join(MASK_KINDS)}, not '{settings.align_race_mask}'")
-        rotation, t_align, alignment = source_rotation, 0.0, None
-        if rotation is None and settings.align == "auto":
+        rotation, t_align, alignment, proxy_record = source_rotation, 0.0, None, {}
+        if (rotation is None and settings.align == "auto" and settings.align_proxy > 0 and method != "diffumatch"
+                and max(source.n_verts, target.n_verts) > settings.align_proxy):
+            t1 = time.perf_counter()
+            rotation, proxy_record = _align_on_proxies(source, target, method, settings, prior, progress,
+                                                       should_cancel)
+            t_align = time.perf_counter() - t1
+            progress = _scaled_progress(progress, PROXY_SHARE, 1.0)
+        elif rotation is None and settings.align == "auto":
             from .align import estimate_rotation
 
             t1 = time.perf_counter()
@@ -743,6 +798,7 @@ def match(source: PreparedShape, target: PreparedShape, method: str = "ini-zoomo
         out = _run_and_race(source, target, method, settings, prior, rotation, alignment, progress, should_cancel)
         if rotation is not None:
             out.timings["align"] = t_align
+        out.align_proxy = proxy_record
         from .align import MIRROR_THRESHOLD, orientation_score, unmirror
 
         out.orientation = orientation_score(source, target, out.p2p)

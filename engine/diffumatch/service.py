@@ -292,10 +292,13 @@ def run_job(job: dict, progress: Progress) -> dict:
             "rotation_deg": round(rotation_angle_deg(corr.rotation, np.eye(3)), 1),
             "orientation": round(float(corr.orientation), 3) if np.isfinite(corr.orientation) else None,
             "mirror_fixed": bool(corr.mirror_fixed),
-            # a runner-up orientation raced the first and won (align.race_runners_up; full and fast modes)
-            "align_race_changed": corr.align_race_winner != 0,
-            # the kept map gave way to its turned partner (fast modes; align.turned_partner)
-            "align_turned": bool(corr.align_turn.get("turned", False)),
+            # a runner-up orientation raced the first and won (align.race_runners_up; full and fast modes),
+            # and the kept map gave way to its turned partner (fast modes; align.turned_partner); with the
+            # alignment on coarse copies (MatchSettings.align_proxy) its record says so
+            "align_race_changed": bool(corr.align_proxy["race_changed"] if corr.align_proxy
+                                       else corr.align_race_winner != 0),
+            "align_turned": bool(corr.align_proxy["turned"] if corr.align_proxy
+                                 else corr.align_turn.get("turned", False)),
             "mirrored": bool(np.isfinite(corr.orientation) and corr.orientation < MIRROR_THRESHOLD),
             "timings": {k: round(float(v), 3) for k, v in lm.timings.items()},
             "outputs": sorted(k for k in results if k != "method")}

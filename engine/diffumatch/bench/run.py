@@ -236,6 +236,9 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
                    **({"align_search": [{"coverage": round(r["coverage"], 4), "degrees": r["degrees"],
                                          "error_x100": error_x100(r["p2p"])} for r in corr.align_search],
                        "align_search_kept": corr.align_search_kept} if corr.align_search else {}),
+                   # the alignment on coarse copies (MatchSettings.align_proxy): its runs' maps live there
+                   **({"align_proxy": {**corr.align_proxy, "verts": list(corr.align_proxy["verts"])}}
+                      if corr.align_proxy else {}),
                    **probe,
                    "timings": {k: round(v, 4) for k, v in corr.timings.items()},
                    "pck": pck_curve(errs, PCK_THRESHOLDS).round(4).tolist()}
@@ -296,6 +299,14 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
         summary["align_searched_pairs"] = len(searched)
         summary["align_search_runs_per_pair"] = float(np.mean([len(r["align_search"]) for r in searched]))
         summary["align_search_moved_pairs"] = int(sum(r["align_search_kept"] >= 0 for r in searched))
+    proxied = [r["align_proxy"] for r in records if "align_proxy" in r]
+    if proxied:  # the alignment ran on coarse copies: their sizes and what its stages did there
+        summary["align_proxy_pairs"] = len(proxied)
+        summary["align_proxy_median_verts"] = [float(np.median([p["verts"][i] for p in proxied])) for i in (0, 1)]
+        summary["align_proxy_race_changed_pairs"] = int(sum(p["race_changed"] for p in proxied))
+        summary["align_proxy_turned_pairs"] = int(sum(p["turned"] for p in proxied))
+        summary["align_proxy_search_runs_per_pair"] = float(np.mean([p["search_runs"] for p in proxied]))
+        summary["align_proxy_search_moved_pairs"] = int(sum(p["search_moved"] for p in proxied))
     if snap_keys:
         summary["snapshot_mean_error_x100"] = {k: float(np.mean([r["snapshots"][k] for r in records
                                                                  if k in r.get("snapshots", {})])) for k in snap_keys}
