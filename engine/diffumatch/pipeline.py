@@ -692,11 +692,11 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
 PROXY_SHARE = 0.8  # with coarse alignment: its share of the progress bar; the shapes' own map has the rest
 
 
-def _scaled_progress(progress: ProgressFn | None, start: float, end: float) -> ProgressFn | None:
-    """``progress`` with its fractions mapped onto [start, end]."""
+def _scaled_progress(progress: ProgressFn | None, start: float, end: float, prefix: str = "") -> ProgressFn | None:
+    """``progress`` with its fractions mapped onto [start, end] and ``prefix`` before each stage."""
     if progress is None:
         return None
-    return lambda stage, frac: progress(stage, start + (end - start) * frac)
+    return lambda stage, frac: progress(prefix + stage, start + (end - start) * frac)
 
 
 def _align_on_proxies(source: PreparedShape, target: PreparedShape, method: str, settings: MatchSettings, prior,
@@ -714,11 +714,9 @@ def _align_on_proxies(source: PreparedShape, target: PreparedShape, method: str,
     coarse_source = coarse_copy(source, settings.align_proxy)
     coarse_target = coarse_copy(target, settings.align_proxy)
     check_cancel(should_cancel)
-    coarse_progress = None if progress is None else (
-        lambda stage, frac: progress(f"aligning on coarse copies: {stage}", PROXY_SHARE * frac))
     coarse = match(coarse_source, coarse_target, method, replace(settings, align_proxy=0, mirror_check=False),
-                   coarse_progress, should_cancel, prior)
-    record = {"verts": (coarse_source.n_verts, coarse_target.n_verts),
+                   _scaled_progress(progress, 0.0, PROXY_SHARE, "aligning on coarse copies: "), should_cancel, prior)
+    record = {"verts": [coarse_source.n_verts, coarse_target.n_verts],
               "race_runs": len(coarse.align_race), "race_changed": bool(coarse.align_race_winner != 0),
               "polish_runs": sum(r["polish_runs"] for r in coarse.align_race) if coarse.align_race
               else max(len(coarse.align_polish) - 1, 0),

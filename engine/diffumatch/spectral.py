@@ -160,11 +160,19 @@ def eigenbasis(stiffness: sp.spmatrix, mass: np.ndarray, k: int) -> tuple[np.nda
                 raise
     order = np.argsort(evals)
     evals = np.clip(evals[order] - eps, 0.0, None)
-    evecs = evecs[:, order]
-    # fix the sign of each eigenvector (largest-magnitude entry positive): determinism
+    return evals, _signs_fixed(evecs[:, order])
+
+
+def _signs_fixed(evecs: np.ndarray) -> np.ndarray:
+    """(n, k) eigenvectors, each with its largest-magnitude entry made positive: determinism."""
     idx = np.argmax(np.abs(evecs), axis=0)
-    evecs *= np.sign(evecs[idx, np.arange(evecs.shape[1])])[None, :]
-    return evals, evecs
+    return evecs * np.sign(evecs[idx, np.arange(evecs.shape[1])])[None, :]
+
+
+def _gradient_operators(mesh: CleanMesh) -> tuple[np.ndarray, sp.csr_matrix, sp.csr_matrix]:
+    """The mesh's (n, 3, 3) tangent frames and its x / y gradient operators in them."""
+    frames = tangent_frames(vertex_normals(mesh.verts, mesh.faces))
+    return (frames, *edge_gradient_operators(mesh.verts, mesh.faces, frames))
 
 
 def biharmonic_embedding(shape: PreparedShape) -> np.ndarray:
@@ -322,8 +330,7 @@ def prepare_shape(verts, faces, *, k: int = DEFAULT_K, name: str = "", cache_dir
     if ops is None:
         W, mass = laplacian_and_mass(mesh.verts, mesh.faces)
         evals, evecs = eigenbasis(W, mass, k)
-        frames = tangent_frames(vertex_normals(mesh.verts, mesh.faces))
-        gx, gy = edge_gradient_operators(mesh.verts, mesh.faces, frames)
+        frames, gx, gy = _gradient_operators(mesh)
         ops = {"stiffness": W, "mass": mass, "evals": evals, "evecs": evecs,
                "grad_x": gx, "grad_y": gy, "frames": frames}
         if use_cache:
@@ -377,10 +384,8 @@ def coarse_copy(shape: PreparedShape, n_verts: int, smoothing: float = 3e-3) -> 
     sampled = shape.evecs[cKDTree(shape.verts).query(mesh.verts)[1], :k]  # (n_c, k)
     smooth = sla.splu((sp.diags(mass) + smoothing * W).tocsc()).solve(mass[:, None] * sampled)
     evals, coeffs = la.eigh(smooth.T @ (W @ smooth), smooth.T @ (mass[:, None] * smooth))
-    evecs = smooth @ coeffs
-    evecs *= np.sign(evecs[np.argmax(np.abs(evecs), axis=0), np.arange(k)])[None, :]  # as eigenbasis()
-    frames = tangent_frames(vertex_normals(mesh.verts, mesh.faces))
-    gx, gy = edge_gradient_operators(mesh.verts, mesh.faces, frames)
+    evecs = _signs_fixed(smooth @ coeffs)
+    frames, gx, gy = _gradient_operators(mesh)
     copy = PreparedShape(mesh=mesh, stiffness=W, mass=mass, evals=np.clip(evals, 0.0, None), evecs=evecs,
                          grad_x=gx, grad_y=gy, frames=frames, name=f"{shape.name} (coarse)",
                          key=_content_key(mesh, k) + "-coarse")

@@ -243,8 +243,7 @@ def precise_part(data_dir: str, n_shapes: int, cache_dir=None, log=print) -> dic
     point of each is its closest point on the source. The map comes from the fast
     axiomatic match; distances are on the unit-area source (x100).
     """
-    from ..mesh import mean_edge_length, midpoint_subdivision
-    from ..mesh import decimate
+    from ..mesh import decimate, mean_edge_length, midpoint_subdivision
     from .datasets import Dataset
 
     ds = Dataset.from_folder(data_dir)

@@ -237,8 +237,7 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
                                          "error_x100": error_x100(r["p2p"])} for r in corr.align_search],
                        "align_search_kept": corr.align_search_kept} if corr.align_search else {}),
                    # the alignment on coarse copies (MatchSettings.align_proxy): its runs' maps live there
-                   **({"align_proxy": {**corr.align_proxy, "verts": list(corr.align_proxy["verts"])}}
-                      if corr.align_proxy else {}),
+                   **({"align_proxy": corr.align_proxy} if corr.align_proxy else {}),
                    **probe,
                    "timings": {k: round(v, 4) for k, v in corr.timings.items()},
                    "pck": pck_curve(errs, PCK_THRESHOLDS).round(4).tolist()}
