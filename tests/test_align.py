@@ -385,6 +385,27 @@ def test_rigidity_tells_a_rigid_map_from_a_swap_and_a_scramble(small_creature):
     assert map_rigidity(src, src, swapped) == pytest.approx(values[0])  # the target's pose does not count
 
 
+def test_signatures_tell_an_isometry_from_a_swap_and_a_scramble(small_creature):
+    from scipy.spatial import cKDTree
+
+    from diffumatch.align import map_signature_discrepancy
+
+    v, f = small_creature
+    R = Rotation.from_euler("xyz", [50, -120, 25], degrees=True).as_matrix()
+    src, tgt = prepare_shape(v, f, k=60), prepare_shape(v @ R.T, f, k=60)
+    ident = np.arange(len(v))
+    w, axes = np.linalg.eigh(np.cov(src.verts.T))
+    turn = Rotation.from_rotvec(np.pi * axes[:, 0]).as_matrix()
+    swapped = cKDTree(src.verts).query(src.verts @ turn.T)[1]  # head <-> tail: no isometry of this creature
+    near = cKDTree(src.verts).query(src.verts, 4)[1]
+    jittered = near[np.arange(len(v)), np.random.default_rng(1).integers(1, 4, len(v))]  # each to a neighbour
+    scrambled = np.random.default_rng(0).permutation(len(v))
+    values = [map_signature_discrepancy(src, tgt, m) for m in (ident, jittered, swapped, scrambled)]
+    assert values[0] < 1e-5  # a rigid copy: every vertex keeps its signature
+    assert values[0] < values[1] < values[2] < values[3]  # measured: 0, 1.12, 2.85, 3.22
+    assert map_signature_discrepancy(src, src, swapped) == pytest.approx(values[2], rel=1e-5)  # the pose does not count
+
+
 def test_mixing_tells_an_isometry_from_a_swap_and_a_scramble(small_creature):
     from scipy.spatial import cKDTree
 
@@ -451,6 +472,20 @@ def test_only_a_clearly_less_mixing_swap_overrules_the_race(small_creature):
     assert kept(race(pick=0.80, near=0.70, swap=0.795)) == 0  # ... by less than the margin
     assert kept(race(pick=0.80, near=0.70, swap=0.85), apart=0.0) == 1  # every map may overrule
     assert kept(race(pick=0.80, near=0.70, swap=0.75), apart=1e9) == 0
+
+
+def test_the_fast_race_can_judge_by_signatures(small_creature):
+    from diffumatch.align import map_signature_discrepancy
+    from diffumatch.pipeline import MatchSettings, match
+
+    src, tgt, R = _rotated_elongated_pair(small_creature)
+    settings = MatchSettings(align="auto", k_final=50, align_race_k=40, align_fast_race_by="signatures",
+                             align_race_mixing_margin=0.0, align_turn_margin=0.0, align_search=0)
+    out = match(src, tgt, "ini-zoomout-resolvent", settings)
+    assert len(out.align_race) >= 2 and _angle_deg(out.rotation, R) < 3.0
+    values = [r["signatures"] for r in out.align_race]  # every raced map's, lower is better
+    assert out.align_race_winner == int(np.argmin(values))
+    assert values[0] == pytest.approx(map_signature_discrepancy(src, tgt, out.align_race[0]["p2p"]))
 
 
 def test_the_fast_race_can_judge_by_mixing(small_creature):

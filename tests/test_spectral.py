@@ -88,3 +88,20 @@ def test_coarse_copy_keeps_the_frame_and_its_basis_matches_its_own(creature, tmp
     assert np.allclose(c.evals[1:60], evals[1:60], rtol=0.02)
     captured = np.linalg.norm(evecs[:, :70].T @ (c.mass[:, None] * c.evecs[:, :60]), axis=0)
     assert captured.min() > 0.98
+
+
+def test_wave_kernel_signatures_are_intrinsic(small_creature, tmp_path):
+    from scipy.spatial.transform import Rotation
+
+    from diffumatch.spectral import wave_kernel_signatures
+
+    v, f = small_creature
+    R = Rotation.from_euler("xyz", [50, -120, 25], degrees=True).as_matrix()
+    a = prepare_shape(v, f, k=60, cache_dir=str(tmp_path))
+    b = prepare_shape(v @ R.T * 3.0 + 1.0, f, k=60, cache_dir=str(tmp_path))  # moved and scaled: normalised away
+    wa, wb = wave_kernel_signatures(a, k=60, n_energies=40), wave_kernel_signatures(b, k=60, n_energies=40)
+    assert wa.shape == (len(v), 40) and np.all(wa >= 0.0) and np.isfinite(wa).all()
+    assert np.abs(wa - wb).max() < 1e-6 * np.abs(wa).max()  # blind to the sign of each eigenvector too
+    # each energy's signature integrates to one: the squared eigenfunctions are mass-normalised
+    assert np.allclose(a.mass @ wa, 1.0, atol=1e-6)
+    assert wave_kernel_signatures(a, k=60, n_energies=40) is wa  # memoised

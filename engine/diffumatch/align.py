@@ -210,9 +210,9 @@ def probe_rotation(source: PreparedShape, target: PreparedShape, prior, settings
     return Alignment(refined(best), scores[best], scores, len(cands), [refined(i) for i in close], distortion)
 
 
-RACE_CRITERIA = ("orientation", "distortion", "coverage", "rigidity", "mixing")
+RACE_CRITERIA = ("orientation", "distortion", "coverage", "rigidity", "mixing", "signatures")
 POLISH_CRITERIA = ("coverage", "rigidity")  # what the polish can keep its refits by (polish_rotation)
-LOWER_IS_BETTER = ("distortion", "rigidity", "mixing")  # the criteria that judge a smaller value better
+LOWER_IS_BETTER = ("distortion", "rigidity", "mixing", "signatures")  # the criteria that judge a smaller value better
 
 
 def map_coverage(source: PreparedShape, p2p: np.ndarray) -> float:
@@ -263,6 +263,31 @@ def map_rigidity(source: PreparedShape, target: PreparedShape, p2p: np.ndarray, 
     return float(np.median(np.sqrt(residual_sq / np.maximum(radius_sq, 1e-30))))
 
 
+def map_signature_discrepancy(source: PreparedShape, target: PreparedShape, p2p: np.ndarray) -> float:
+    """How far the target -> source map ``p2p`` (n_T,) is from preserving wave-kernel signatures.
+
+    The target-area-weighted mean distance between each target vertex's signature and its
+    image's (:func:`~diffumatch.spectral.wave_kernel_signatures`), each energy scaled by the
+    root mean square of that signature over both shapes, so every energy weighs alike. A
+    person's front/back swap is close to an isometry of the body taken as cylinders, and
+    coverage cannot tell it from the right map; but it sends the face onto the back of the
+    head and the toes onto the heels, whose signatures differ at the higher energies. As the
+    fast race's judge, on 36 raced rotated SCAPE_a pairs (learned mask, the race maps at 60;
+    16 of them chosen where the race had a right run and kept a swap) it kept 17.14 against
+    24.19 for coverage with the mixing overrule, and it made no pick worse there or on 12
+    raced pairs each of FAUST_r and TOSCA_r (docs/BENCHMARKS.md, "Judging the race by
+    wave-kernel signatures"). Lower is better; compare only maps between the same two shapes.
+    """
+    from .spectral import wave_kernel_signatures
+
+    f_s, f_t = wave_kernel_signatures(source), wave_kernel_signatures(target)
+    w_s, w_t = source.mass / source.mass.sum(), target.mass / target.mass.sum()
+    scale = np.sqrt(0.5 * (w_s @ f_s ** 2 + w_t @ f_t ** 2))  # (n_energies,)
+    scale = np.where(scale > 0, scale, 1.0)
+    gap = np.linalg.norm((f_t - f_s[p2p]) / scale, axis=1)
+    return float(w_t @ gap)
+
+
 def map_frequency_mixing(source: PreparedShape, target: PreparedShape, p2p: np.ndarray, k_start: int,
                          k_end: int, step: int = 5, *, n_samples: int = 2000, band: float = 0.03) -> float:
     """How much the target -> source map ``p2p`` (n_T,) mixes frequencies once refined.
@@ -309,14 +334,17 @@ def maps_apart(source: PreparedShape, target: PreparedShape, p2p_a: np.ndarray, 
 def map_judge(by: str, source: PreparedShape, target: PreparedShape, p2p: np.ndarray,
               mixing_k: tuple | None = None) -> float:
     """One race criterion of a target -> source map that needs no :class:`Alignment`:
-    ``orientation``, ``coverage``, ``rigidity``, or ``mixing`` (with ``mixing_k`` = (k_start, k_end) or
-    (k_start, k_end, ZoomOut step), :func:`map_frequency_mixing`'s arguments)."""
+    ``orientation``, ``coverage``, ``rigidity``, ``signatures`` (:func:`map_signature_discrepancy`), or
+    ``mixing`` (with ``mixing_k`` = (k_start, k_end) or (k_start, k_end, ZoomOut step),
+    :func:`map_frequency_mixing`'s arguments)."""
     if by == "orientation":
         return orientation_score(source, target, p2p)
     if by == "coverage":
         return map_coverage(source, p2p)
     if by == "rigidity":
         return map_rigidity(source, target, p2p)
+    if by == "signatures":
+        return map_signature_discrepancy(source, target, p2p)
     if by == "mixing":
         if mixing_k is None:
             raise ValueError("judging by mixing needs mixing_k = (k_start, k_end)")
@@ -327,9 +355,9 @@ def map_judge(by: str, source: PreparedShape, target: PreparedShape, p2p: np.nda
 def map_judges(alignment: Alignment, source: PreparedShape, target: PreparedShape, p2p: np.ndarray,
                mixing_k: tuple | None = None) -> dict:
     """Every race criterion of one target -> source map: ``distortion`` (needs
-    ``alignment.distortion``), ``orientation``, ``coverage``, ``rigidity``, and with
+    ``alignment.distortion``), ``orientation``, ``coverage``, ``rigidity``, ``signatures``, and with
     ``mixing_k`` (as :func:`map_judge` takes it) ``mixing`` (:func:`map_frequency_mixing`, a ZoomOut)."""
-    names = ("orientation", "coverage", "rigidity") + (("mixing",) if mixing_k is not None else ())
+    names = ("orientation", "coverage", "rigidity", "signatures") + (("mixing",) if mixing_k is not None else ())
     return {"distortion": alignment.distortion(p2p), **{c: map_judge(c, source, target, p2p, mixing_k) for c in names}}
 
 
@@ -440,6 +468,8 @@ def race_runners_up(first, alignment: Alignment, run, source: PreparedShape, tar
     right). ``by="rigidity"`` keeps the map that moves small patches most rigidly
     (:func:`map_rigidity`). ``by="mixing"`` keeps the map whose ZoomOut from its size
     ``mixing_k[0]`` to ``mixing_k[1]`` mixes frequencies least (:func:`map_frequency_mixing`).
+    ``by="signatures"`` keeps the map that best preserves wave-kernel signatures
+    (:func:`map_signature_discrepancy`).
     Figures: docs/BENCHMARKS.md, "Racing the runner-up" and "Polishing every candidate".
 
     Args:
@@ -448,7 +478,7 @@ def race_runners_up(first, alignment: Alignment, run, source: PreparedShape, tar
     Returns:
         (winner, runs): the index of the kept run, and per run (the first run's first) a dict
         with its ``rotation`` (3, 3), ``result``, and its final map's judges
-        (:func:`map_judges`: ``distortion``, ``orientation``, ``coverage``, ``rigidity``, and
+        (:func:`map_judges`: ``distortion``, ``orientation``, ``coverage``, ``rigidity``, ``signatures``, and
         ``mixing`` with ``mixing_k``).
     """
     if by not in RACE_CRITERIA:

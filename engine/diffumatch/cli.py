@@ -316,8 +316,9 @@ def build_parser() -> argparse.ArgumentParser:
                              "(default %g)" % MatchSettings.align_polish_full_min_deg)
         sp.add_argument("--align-race-by", default=None, choices=list(RACE_CRITERIA),
                         help="full mode: how the race judges the final maps (default %s)" % MatchSettings.align_race_by)
-        sp.add_argument("--align-fast-race-by", default=None, choices=[*POLISH_CRITERIA, "mixing"],
+        sp.add_argument("--align-fast-race-by", default=None, choices=[*POLISH_CRITERIA, "mixing", "signatures"],
                         help="fast modes: how the race judges the polished maps, and the polish its runs "
+                             "(mixing and signatures: the polish keeps its runs by coverage) "
                              "(default %s)" % MatchSettings.align_fast_race_by)
         sp.add_argument("--align-race-mixing-margin", type=float, default=None, metavar="M",
                         help="fast modes with --align auto: the race's pick gives way to a candidate whose map, "

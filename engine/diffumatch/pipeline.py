@@ -130,7 +130,7 @@ class Correspondence:
             (align.race_runners_up; full mode: whole runs, fast modes: maps refined to
             ``MatchSettings.align_race_k``, each after its own polish): per run, the first's
             first, a dict with its map ``p2p`` (n_T,), its ``distortion``, ``orientation``,
-            ``coverage``, ``rigidity`` and, when judged, ``mixing`` (align.map_judges) and ``apart``
+            ``coverage``, ``rigidity``, ``signatures`` and, when judged, ``mixing`` (align.map_judges) and ``apart``
             (align.maps_apart from the race's pick before the mixing check), ``turned`` (with the
             turn check of every raced map: whether its map, and the judges above, are its turned
             partner's; :func:`_turn_race`), ``polish_runs``, the runs
@@ -440,7 +440,7 @@ def _polish(out: Correspondence, run, source, target, rounds: int, min_deg: floa
 
 def _record_race(out: Correspondence, race: list, winner: int) -> None:
     out.align_race = [{"distortion": r["distortion"], "orientation": r["orientation"], "coverage": r["coverage"],
-                       "rigidity": r["rigidity"],
+                       "rigidity": r["rigidity"], "signatures": r["signatures"],
                        **({key: r[key] for key in ("mixing", "apart", "turned") if key in r}),
                        "polish_runs": max(len(r["result"].align_polish) - 1, 0),
                        **({"search_kept": r["result"].align_search_kept} if r["result"].align_search else {}),

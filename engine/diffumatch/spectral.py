@@ -188,6 +188,27 @@ def biharmonic_embedding(shape: PreparedShape) -> np.ndarray:
     return shape.evecs[:, keep] / shape.evals[keep][None, :]
 
 
+def wave_kernel_signatures(shape: PreparedShape, k: int = 100, n_energies: int = 100,
+                           variance: float = 7.0) -> np.ndarray:
+    """(n, n_energies) wave-kernel signatures (Aubry et al. 2011) from the first ``k`` eigenpairs.
+
+    ``WKS(x, e) = sum_j phi_j(x)^2 g_e(lambda_j) / sum_j g_e(lambda_j)`` with Gaussians
+    ``g_e`` in log-eigenvalue, centred on ``n_energies`` energies spread evenly between the
+    smallest and the largest non-zero log-eigenvalue used, of width ``variance`` energy steps.
+    Intrinsic (isometry-invariant) and blind to reflections. Memoised in ``shape.memo``.
+    """
+    key = ("wks", k, n_energies, variance)
+    if key not in shape.memo:
+        k = min(k, shape.evals.shape[0])
+        keep = shape.evals[:k] > 1e-8 * max(float(shape.evals[:k].max()), 1e-30)  # constants say nothing
+        log_ev, phi = np.log(shape.evals[:k][keep]), shape.evecs[:, :k][:, keep]
+        energies = np.linspace(log_ev[0], log_ev[-1], n_energies)
+        sigma = variance * max(float(energies[1] - energies[0]), 1e-12) if n_energies > 1 else 1.0
+        g = np.exp(-((energies[:, None] - log_ev[None, :]) ** 2) / (2.0 * sigma ** 2))  # (n_energies, k')
+        shape.memo[key] = (phi ** 2) @ (g / g.sum(1, keepdims=True)).T
+    return shape.memo[key]
+
+
 def vertex_normals(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(n, 3) area-weighted unit vertex normals (isolated cases fall back to +z)."""
     fn = np.cross(verts[faces[:, 1]] - verts[faces[:, 0]], verts[faces[:, 2]] - verts[faces[:, 0]])
