@@ -366,40 +366,36 @@ def test_distortion_tells_an_isometry_from_a_front_back_swap(small_creature):
     assert distortion(swapped) < distortion(scrambled)
 
 
-def test_rigidity_tells_a_rigid_map_from_a_swap_and_a_scramble(small_creature):
+def _rigid_copy_and_maps(small_creature):
+    """(source, its rotated copy, and maps from the copy onto the source: the identity, each vertex
+    to a neighbour, head <-> tail (a 180-degree turn about the shortest principal axis, no
+    isometry of this creature), a scramble), k = 60."""
     from scipy.spatial import cKDTree
 
     v, f = small_creature
     R = Rotation.from_euler("xyz", [50, -120, 25], degrees=True).as_matrix()
     src, tgt = prepare_shape(v, f, k=60), prepare_shape(v @ R.T, f, k=60)
-    ident = np.arange(len(v))
-    assert map_rigidity(src, tgt, ident) < 1e-9  # a rigid motion of the whole shape moves every patch rigidly
     w, axes = np.linalg.eigh(np.cov(src.verts.T))
     turn = Rotation.from_rotvec(np.pi * axes[:, 0]).as_matrix()
-    swapped = cKDTree(src.verts).query(src.verts @ turn.T)[1]  # head <-> tail: patches land bent
+    swapped = cKDTree(src.verts).query(src.verts @ turn.T)[1]
     near = cKDTree(src.verts).query(src.verts, 4)[1]
-    jittered = near[np.arange(len(v)), np.random.default_rng(1).integers(1, 4, len(v))]  # each to a neighbour
+    jittered = near[np.arange(len(v)), np.random.default_rng(1).integers(1, 4, len(v))]
     scrambled = np.random.default_rng(0).permutation(len(v))
-    values = [map_rigidity(src, tgt, m) for m in (swapped, jittered, scrambled)]
+    return src, tgt, np.arange(len(v)), jittered, swapped, scrambled
+
+
+def test_rigidity_tells_a_rigid_map_from_a_swap_and_a_scramble(small_creature):
+    src, tgt, ident, jittered, swapped, scrambled = _rigid_copy_and_maps(small_creature)
+    assert map_rigidity(src, tgt, ident) < 1e-9  # a rigid motion of the whole shape moves every patch rigidly
+    values = [map_rigidity(src, tgt, m) for m in (swapped, jittered, scrambled)]  # a swap's patches land bent
     assert 0.2 < values[0] < values[1] < values[2] and values[2] > 2.0  # measured: 0.384, 0.828, 5.81
     assert map_rigidity(src, src, swapped) == pytest.approx(values[0])  # the target's pose does not count
 
 
 def test_signatures_tell_an_isometry_from_a_swap_and_a_scramble(small_creature):
-    from scipy.spatial import cKDTree
-
     from diffumatch.align import map_signature_discrepancy
 
-    v, f = small_creature
-    R = Rotation.from_euler("xyz", [50, -120, 25], degrees=True).as_matrix()
-    src, tgt = prepare_shape(v, f, k=60), prepare_shape(v @ R.T, f, k=60)
-    ident = np.arange(len(v))
-    w, axes = np.linalg.eigh(np.cov(src.verts.T))
-    turn = Rotation.from_rotvec(np.pi * axes[:, 0]).as_matrix()
-    swapped = cKDTree(src.verts).query(src.verts @ turn.T)[1]  # head <-> tail: no isometry of this creature
-    near = cKDTree(src.verts).query(src.verts, 4)[1]
-    jittered = near[np.arange(len(v)), np.random.default_rng(1).integers(1, 4, len(v))]  # each to a neighbour
-    scrambled = np.random.default_rng(0).permutation(len(v))
+    src, tgt, ident, jittered, swapped, scrambled = _rigid_copy_and_maps(small_creature)
     values = [map_signature_discrepancy(src, tgt, m) for m in (ident, jittered, swapped, scrambled)]
     assert values[0] < 1e-5  # a rigid copy: every vertex keeps its signature
     assert values[0] < values[1] < values[2] < values[3]  # measured: 0, 1.12, 2.85, 3.22
@@ -407,20 +403,9 @@ def test_signatures_tell_an_isometry_from_a_swap_and_a_scramble(small_creature):
 
 
 def test_mixing_tells_an_isometry_from_a_swap_and_a_scramble(small_creature):
-    from scipy.spatial import cKDTree
-
     from diffumatch.align import map_frequency_mixing
 
-    v, f = small_creature
-    R = Rotation.from_euler("xyz", [50, -120, 25], degrees=True).as_matrix()
-    src, tgt = prepare_shape(v, f, k=60), prepare_shape(v @ R.T, f, k=60)
-    ident = np.arange(len(v))
-    w, axes = np.linalg.eigh(np.cov(src.verts.T))
-    turn = Rotation.from_rotvec(np.pi * axes[:, 0]).as_matrix()
-    swapped = cKDTree(src.verts).query(src.verts @ turn.T)[1]  # head <-> tail: no isometry of this creature
-    near = cKDTree(src.verts).query(src.verts, 4)[1]
-    jittered = near[np.arange(len(v)), np.random.default_rng(1).integers(1, 4, len(v))]  # each to a neighbour
-    scrambled = np.random.default_rng(0).permutation(len(v))
+    src, tgt, ident, jittered, swapped, scrambled = _rigid_copy_and_maps(small_creature)
     values = [map_frequency_mixing(src, tgt, m, 30, 60) for m in (ident, jittered, swapped, scrambled)]
     # an isometry keeps each eigenfunction's frequency, and ZoomOut turns a jittered copy of it back
     # into it; a swap and a scramble spread over other frequencies (measured: 0, 0, 0.758, 0.947)

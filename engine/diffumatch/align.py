@@ -275,9 +275,10 @@ def map_signature_discrepancy(source: PreparedShape, target: PreparedShape, p2p:
     right map differs too, though: as the fast race's only judge (without the mixing
     overrule) the first 24 rotated SCAPE_a pairs give 7.03 against 5.30 for the defaults,
     because on mesh052 -> mesh054 it keeps a clean swap (50.05 at the race's size) over a
-    rough right map (16.28) that the defaults keep and polish to 1.60; on 89 of the first 96
-    pairs' race maps it keeps 9.78 against 9.55 (docs/BENCHMARKS.md, "Judging the race by
-    wave-kernel signatures"). So it is recorded for every raced map, and not the default.
+    rough right map (16.28) that the defaults keep and polish to 1.60. On the race maps of all
+    190 pairs it keeps 12.40 at the race's size against 12.86, 7 pairs better by more than 5
+    and 5 worse (docs/BENCHMARKS.md, "Judging the race by wave-kernel signatures"). So it is
+    recorded for every raced map, and not the default.
     Lower is better; compare only maps between the same two shapes.
     """
     from .spectral import wave_kernel_signatures
@@ -402,7 +403,9 @@ def majority_pick(race: list, fallback: int, judges: tuple = VOTE_JUDGES) -> int
     map on some rotated SCAPE_a pairs: coverage where a swap reaches more of the source, the
     frequency mixing of the refined map where the right map is rough, and the wave-kernel
     signatures of the refined map where a rough right map keeps them poorly. They fail on
-    different pairs (docs/BENCHMARKS.md, "A majority of three judges")."""
+    different pairs, but a majority of them gains little: on the race maps of all 190 rotated
+    SCAPE_a pairs it keeps 12.68 at the race's size against 12.86 for the defaults
+    (docs/BENCHMARKS.md, "Judging the race by wave-kernel signatures")."""
     picks = [best_judged(race, j) for j in judges]
     counts = np.bincount(picks, minlength=len(race))
     return int(np.argmax(counts)) if counts.max() >= 2 else fallback
