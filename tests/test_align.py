@@ -473,24 +473,6 @@ def test_the_fast_race_can_judge_by_signatures(small_creature):
     assert values[0] == pytest.approx(map_signature_discrepancy(src, tgt, out.align_race[0]["p2p"]))
 
 
-def test_the_fast_race_records_the_refined_maps_signatures_and_can_vote(small_creature):
-    from diffumatch.align import majority_pick, map_frequency_mixing, map_signature_discrepancy
-    from diffumatch.pipeline import MatchSettings, match
-
-    src, tgt, R = _rotated_elongated_pair(small_creature)
-    base = dict(align="auto", k_final=50, align_race_k=40, align_turn_margin=0.0, align_search=0)
-    out = match(src, tgt, "ini-zoomout-resolvent", MatchSettings(**base))  # the mixing overrule judges by mixing
-    race = out.align_race
-    assert len(race) >= 2 and all("refined_signatures" in r for r in race)
-    step = MatchSettings.align_race_mixing_step
-    mixing, refined = map_frequency_mixing(src, tgt, race[0]["p2p"], 40, 50, step, return_map=True)
-    assert mixing == pytest.approx(race[0]["mixing"]) and refined.shape == (tgt.n_verts,)
-    assert race[0]["refined_signatures"] == pytest.approx(map_signature_discrepancy(src, tgt, refined))
-    voted = match(src, tgt, "ini-zoomout-resolvent", MatchSettings(**base, align_race_vote=True))
-    assert voted.align_race_winner == majority_pick(race, out.align_race_winner)
-    assert _angle_deg(voted.rotation, R) < 3.0
-
-
 def test_the_fast_race_can_judge_by_mixing(small_creature):
     from diffumatch.align import map_frequency_mixing, maps_apart, mixing_overrule
     from diffumatch.pipeline import MatchSettings, match
@@ -822,16 +804,3 @@ def test_biharmonic_embedding_skips_the_constant_modes_of_loose_parts(small_crea
     emb = biharmonic_embedding(two)
     assert np.isfinite(emb).all() and emb.shape == (2 * len(v), 38)
 
-
-def test_a_majority_of_two_judges_picks_the_run_else_the_fallback():
-    from diffumatch.align import majority_pick
-
-    def race(*rows):
-        return [dict(zip(("coverage", "mixing", "refined_signatures"), r)) for r in rows]
-
-    # coverage (higher is better) likes run 1, mixing and the signatures (lower is better) run 2
-    assert majority_pick(race((0.60, 0.80, 2.0), (0.70, 0.85, 2.5), (0.65, 0.75, 1.5)), fallback=0) == 2
-    assert majority_pick(race((0.60, 0.80, 2.0), (0.70, 0.75, 2.5), (0.65, 0.85, 1.5)), fallback=1) == 1
-    # each judge likes another run: the fallback stands
-    assert majority_pick(race((0.70, 0.80, 2.0), (0.60, 0.75, 2.5), (0.65, 0.85, 1.5)), fallback=0) == 0
-    assert majority_pick(race((0.70, 0.80, 2.0), (0.60, 0.75, 2.5), (0.65, 0.85, 1.5)), fallback=2) == 2

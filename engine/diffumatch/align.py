@@ -212,7 +212,7 @@ def probe_rotation(source: PreparedShape, target: PreparedShape, prior, settings
 
 RACE_CRITERIA = ("orientation", "distortion", "coverage", "rigidity", "mixing", "signatures")
 POLISH_CRITERIA = ("coverage", "rigidity")  # what the polish can keep its refits by (polish_rotation)
-LOWER_IS_BETTER = ("distortion", "rigidity", "mixing", "signatures", "refined_signatures")  # the criteria that judge a smaller value better
+LOWER_IS_BETTER = ("distortion", "rigidity", "mixing", "signatures")  # the criteria that judge a smaller value better
 
 
 def map_coverage(source: PreparedShape, p2p: np.ndarray) -> float:
@@ -292,8 +292,7 @@ def map_signature_discrepancy(source: PreparedShape, target: PreparedShape, p2p:
 
 
 def map_frequency_mixing(source: PreparedShape, target: PreparedShape, p2p: np.ndarray, k_start: int,
-                         k_end: int, step: int = 5, *, n_samples: int = 2000, band: float = 0.03,
-                         return_map: bool = False):
+                         k_end: int, step: int = 5, *, n_samples: int = 2000, band: float = 0.03) -> float:
     """How much the target -> source map ``p2p`` (n_T,) mixes frequencies once refined.
 
     The map's (k_start, k_start) functional map is refined by ZoomOut to ``k_end``, ``step``
@@ -306,7 +305,7 @@ def map_frequency_mixing(source: PreparedShape, target: PreparedShape, p2p: np.n
     as proper, covering and undistorted as the right map at the race's size; it is no
     symmetry of the face, hands and feet, which only the higher frequencies resolve, so its
     refined map spreads over other frequencies. In [0, 1]; compare only maps between the same
-    two shapes. With ``return_map``: (mixing, the refined map's point map (n_T,)).
+    two shapes.
     """
     k_end = min(k_end, source.evecs.shape[1], target.evecs.shape[1])
     k_start = min(k_start, k_end)
@@ -318,10 +317,9 @@ def map_frequency_mixing(source: PreparedShape, target: PreparedShape, p2p: np.n
                           ops_t["mass"])
     # sampled only where there are more samples than basis functions, as sampled ZoomOut needs
     zoomout = MatchSettings(zoomout_step=step, zoomout_samples=n_samples if n_samples > k_end else 0)
-    C, refined = refine_map(C, source, target, zoomout, k_end=k_end, final_p2p=return_map)
+    C, _ = refine_map(C, source, target, zoomout, k_end=k_end, final_p2p=False)
     energy = C[1:, 1:] ** 2
-    mixing = float(energy[outside].sum() / energy.sum().clamp_min(1e-30))
-    return (mixing, refined.cpu().numpy().astype(np.int64)) if return_map else mixing
+    return float(energy[outside].sum() / energy.sum().clamp_min(1e-30))
 
 
 def maps_apart(source: PreparedShape, target: PreparedShape, p2p_a: np.ndarray, p2p_b: np.ndarray) -> float:
@@ -361,14 +359,9 @@ def map_judges(alignment: Alignment, source: PreparedShape, target: PreparedShap
                mixing_k: tuple | None = None) -> dict:
     """Every race criterion of one target -> source map: ``distortion`` (needs
     ``alignment.distortion``), ``orientation``, ``coverage``, ``rigidity``, ``signatures``, and with
-    ``mixing_k`` (as :func:`map_judge` takes it) ``mixing`` (:func:`map_frequency_mixing`, a ZoomOut)
-    and ``refined_signatures``, the signatures judge of the map that ZoomOut refined."""
-    names = ("orientation", "coverage", "rigidity", "signatures")
-    judges = {"distortion": alignment.distortion(p2p), **{c: map_judge(c, source, target, p2p) for c in names}}
-    if mixing_k is not None:  # the refined map the mixing judge makes is judged by its signatures too
-        judges["mixing"], refined = map_frequency_mixing(source, target, p2p, *mixing_k, return_map=True)
-        judges["refined_signatures"] = map_signature_discrepancy(source, target, refined)
-    return judges
+    ``mixing_k`` (as :func:`map_judge` takes it) ``mixing`` (:func:`map_frequency_mixing`, a ZoomOut)."""
+    names = ("orientation", "coverage", "rigidity", "signatures") + (("mixing",) if mixing_k is not None else ())
+    return {"distortion": alignment.distortion(p2p), **{c: map_judge(c, source, target, p2p, mixing_k) for c in names}}
 
 
 def best_judged(runs: list, by: str) -> int:
@@ -390,25 +383,6 @@ def mixing_overrule(race: list, winner: int, *, margin: float, apart: float) -> 
         return winner
     least = far[best_judged([race[k] for k in far], "mixing")]
     return least if race[least]["mixing"] < race[winner]["mixing"] - margin else winner
-
-
-VOTE_JUDGES = ("coverage", "mixing", "refined_signatures")  # the judges of majority_pick
-
-
-def majority_pick(race: list, fallback: int, judges: tuple = VOTE_JUDGES) -> int:
-    """The run of ``race`` (dicts holding each of ``judges``) that at least two of the
-    ``judges`` rank best (:func:`best_judged`), or ``fallback`` when no two agree.
-
-    Each of the three default judges alone keeps a person's front/back swap over the right
-    map on some rotated SCAPE_a pairs: coverage where a swap reaches more of the source, the
-    frequency mixing of the refined map where the right map is rough, and the wave-kernel
-    signatures of the refined map where a rough right map keeps them poorly. They fail on
-    different pairs, but a majority of them gains little: on the race maps of all 190 rotated
-    SCAPE_a pairs it keeps 12.68 at the race's size against 12.86 for the defaults
-    (docs/BENCHMARKS.md, "Judging the race by wave-kernel signatures")."""
-    picks = [best_judged(race, j) for j in judges]
-    counts = np.bincount(picks, minlength=len(race))
-    return int(np.argmax(counts)) if counts.max() >= 2 else fallback
 
 
 def self_turns(shape: PreparedShape) -> list:

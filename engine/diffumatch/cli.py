@@ -23,7 +23,7 @@ def _degrees_list(text: str) -> tuple:
 
 
 ALIGN_OPTIONS = ("align_race_ratio", "align_race_by", "align_fast_race_by", "align_race_mixing_margin",
-                 "align_race_vote", "align_race_mixing_step", "align_race_mixing_apart", "align_race_samples", "align_turn_margin",
+                 "align_race_mixing_step", "align_race_mixing_apart", "align_race_samples", "align_turn_margin",
                  "align_turn_coverage_gap", "align_turn_each", "align_turn_samples", "align_search",
                  "align_search_deg", "align_search_samples", "align_search_each", "align_fast_race",
                  "align_race_draws", "align_race_mask", "align_polish", "align_polish_full",
@@ -320,10 +320,6 @@ def build_parser() -> argparse.ArgumentParser:
                         help="fast modes: how the race judges the polished maps, and the polish its runs "
                              "(mixing and signatures: the polish keeps its runs by coverage) "
                              "(default %s)" % MatchSettings.align_fast_race_by)
-        sp.add_argument("--align-race-vote", type=int, default=None, choices=[0, 1],
-                        help="fast modes with the mixing judge: 1 keeps, after the overrule, a raced map that two of "
-                             "coverage, mixing and the refined map's signatures rank best (default %d)"
-                             % MatchSettings.align_race_vote)
         sp.add_argument("--align-race-mixing-margin", type=float, default=None, metavar="M",
                         help="fast modes with --align auto: the race's pick gives way to a candidate whose map, "
                              "refined to the final size, mixes frequencies less by more than M (default %g; 0: off)"

@@ -74,8 +74,6 @@ class MatchSettings:
     align_race_mixing_step: int = 20  # the mixing judge's ZoomOut step (align.map_frequency_mixing); 10 kept
     # all 120 first-40 picks of step 5 at half its cost (docs/BENCHMARKS.md, "Only a swap may overrule the race"),
     # 20 every pick of 10 in the scratch study of "The turned partner of every raced map"
-    align_race_vote: bool = False  # fast modes, with the mixing judge: after the overrule, a run that two of
-    # coverage, mixing and the refined map's signatures rank best is kept (align.majority_pick)
     align_race_mixing_apart: float = 0.15  # with the margin: only a map this far from the pick's may overrule it
     # (align.maps_apart): a swap is 0.19-0.59 away, FAUST_r 081 -> 098's tilted maps 0.096 (learned), 0.113 (resolvent)
     align_turn_margin: float = 0.01  # fast modes, > 0: a raced (or the kept) map gives way to its best covering
@@ -133,8 +131,7 @@ class Correspondence:
             (align.race_runners_up; full mode: whole runs, fast modes: maps refined to
             ``MatchSettings.align_race_k``, each after its own polish): per run, the first's
             first, a dict with its map ``p2p`` (n_T,), its ``distortion``, ``orientation``,
-            ``coverage``, ``rigidity``, ``signatures`` and, when judged, ``mixing`` and ``refined_signatures``
-            (align.map_judges) and ``apart``
+            ``coverage``, ``rigidity``, ``signatures`` and, when judged, ``mixing`` (align.map_judges) and ``apart``
             (align.maps_apart from the race's pick before the mixing check), ``turned`` (with the
             turn check of every raced map: whether its map, and the judges above, are its turned
             partner's; :func:`_turn_race`), ``polish_runs``, the runs
@@ -153,8 +150,7 @@ class Correspondence:
             that map's best covering turned partner, its ``axis``, ``p2p`` (n_T,; at the race's
             size), ``coverage`` and ``mixing``, the checked map's ``kept_coverage`` and
             ``kept_mixing`` (both mixings NaN when the partner covered too little to be judged),
-            the partner's ``refined_signatures`` (as align.map_judges; NaN when not judged), and
-            whether the partner replaced it (``turned``).
+            and whether the partner replaced it (``turned``).
         align_search: fast modes with alignment and ``MatchSettings.align_search`` > 0 (see
             :func:`_search`): per search run its map ``p2p`` (n_T,; at the race's size), its
             ``coverage`` and ``degrees``; align_search_kept: the index of the run kept (-1: the
@@ -446,7 +442,7 @@ def _polish(out: Correspondence, run, source, target, rounds: int, min_deg: floa
 def _record_race(out: Correspondence, race: list, winner: int) -> None:
     out.align_race = [{"distortion": r["distortion"], "orientation": r["orientation"], "coverage": r["coverage"],
                        "rigidity": r["rigidity"], "signatures": r["signatures"],
-                       **({key: r[key] for key in ("mixing", "refined_signatures", "apart", "turned") if key in r}),
+                       **({key: r[key] for key in ("mixing", "apart", "turned") if key in r}),
                        "polish_runs": max(len(r["result"].align_polish) - 1, 0),
                        **({"search_kept": r["result"].align_search_kept} if r["result"].align_search else {}),
                        "draws": r.get("draws", []), "p2p": r["result"].p2p} for r in race]
@@ -475,23 +471,21 @@ def _turn_check(out: Correspondence, source, target, settings: MatchSettings, mi
     ``kept``: the map's ``coverage`` and ``mixing`` where already judged (a race's run).
     Records ``out.align_turn``; returns whether it turned.
     """
-    from .align import map_coverage, map_frequency_mixing, map_signature_discrepancy, turned_partner
+    from .align import map_coverage, map_frequency_mixing, turned_partner
 
     t0 = time.perf_counter()
     kept = kept or {}
     partner = turned_partner(source, target, out.p2p, replace(settings, zoomout_samples=settings.align_turn_samples),
                              out.fmap.shape[0], should_cancel)
     kept_coverage = kept["coverage"] if "coverage" in kept else map_coverage(source, out.p2p)
-    mixing = kept_mixing = refined_signatures = float("nan")
+    mixing = kept_mixing = float("nan")
     if partner["coverage"] >= kept_coverage - settings.align_turn_coverage_gap:
         kept_mixing = kept["mixing"] if "mixing" in kept else map_frequency_mixing(source, target, out.p2p, *mixing_k)
         check_cancel(should_cancel)
-        mixing, refined = map_frequency_mixing(source, target, partner["p2p"], *mixing_k, return_map=True)
-        refined_signatures = map_signature_discrepancy(source, target, refined)
+        mixing = map_frequency_mixing(source, target, partner["p2p"], *mixing_k)
     turned = bool(mixing < kept_mixing - settings.align_turn_margin)  # False when not judged (NaN)
     out.align_turn = {"axis": partner["axis"], "p2p": partner["p2p"], "coverage": partner["coverage"],
-                      "kept_coverage": kept_coverage, "mixing": mixing, "kept_mixing": kept_mixing,
-                      "refined_signatures": refined_signatures, "turned": turned}
+                      "kept_coverage": kept_coverage, "mixing": mixing, "kept_mixing": kept_mixing, "turned": turned}
     if turned:
         out.p2p, out.rotation = partner["p2p"], out.rotation @ partner["turn"]
         out.fmap, out.fmap_init = partner["fmap"].cpu().numpy(), partner["fmap_init"].cpu().numpy()
@@ -513,7 +507,7 @@ def _turn_race(race: list, alignment, source, target, settings: MatchSettings, m
         result = r["result"]
         if _turn_check(result, source, target, settings, mixing_k, should_cancel, kept=r):
             r.update(map_judges(alignment, source, target, result.p2p), mixing=result.align_turn["mixing"],
-                     refined_signatures=result.align_turn["refined_signatures"], rotation=result.rotation)
+                     rotation=result.rotation)
         r["turned"] = result.align_turn["turned"]
 
 
@@ -574,8 +568,8 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
     target samples; a map the search keeps is refined on to ``k_final`` like the race's (under
     another race mask, the method's own map comes from the search's rotation).
     """
-    from .align import (POLISH_CRITERIA, best_judged, majority_pick, map_judge, map_judges, maps_apart,
-                        mixing_overrule, race_runners_up)
+    from .align import (POLISH_CRITERIA, best_judged, map_judge, map_judges, maps_apart, mixing_overrule,
+                        race_runners_up)
 
     s = settings
     race_kind = s.align_race_mask or kind
@@ -660,8 +654,6 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
             for r in race:
                 r["apart"] = maps_apart(source, target, race[winner]["result"].p2p, r["result"].p2p)
             winner = mixing_overrule(race, winner, margin=margin, apart=s.align_race_mixing_apart)
-        if s.align_race_vote and all("mixing" in r for r in race):  # the three judges fail on different pairs
-            winner = majority_pick(race, winner)
         out = race[winner]["result"]
         # the race's own cost is the losers' runs and polish and the judging; the winner's are its map's
         out.timings = {**out.timings, "align_race": time.perf_counter() - t0 - sum(out.timings.values())}

@@ -214,8 +214,7 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
                                        "coverage": round(r["coverage"], 4),
                                        "rigidity": round(r["rigidity"], 4),
                                        **({"signatures": round(r["signatures"], 4)} if "signatures" in r else {}),
-                                       **({key: round(r[key], 4) for key in ("mixing", "refined_signatures", "apart")
-                                           if key in r}),
+                                       **({key: round(r[key], 4) for key in ("mixing", "apart") if key in r}),
                                        **({"turned": r["turned"]} if "turned" in r else {}),
                                        "polish_runs": r["polish_runs"],
                                        **({"search_kept": r["search_kept"]} if "search_kept" in r else {}),
