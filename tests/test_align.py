@@ -803,4 +803,3 @@ def test_biharmonic_embedding_skips_the_constant_modes_of_loose_parts(small_crea
     two = prepare_shape(np.concatenate([v, v + 5.0]), np.concatenate([f, f + len(v)]), k=40)
     emb = biharmonic_embedding(two)
     assert np.isfinite(emb).all() and emb.shape == (2 * len(v), 38)
-
