@@ -110,6 +110,16 @@ def test_train_prior_cli_records_the_run(tmp_path):
     assert main(args) == 0
     table = (tmp_path / "docs" / "BENCHMARKS.md").read_text()
     assert "<!-- bench:prior-training:start -->" in table and "| synthetic@tiny | 64 | ? |" in table
+    # several sets train together; the row and the model card name both, with each licence
+    more = str(tmp_path / "more.npz")
+    atomic_save_npz(more, maps=_diag_maps(32), stat_source=np.asarray("quadrupeds"), stat_n_maps=np.asarray(32))
+    weights = str(tmp_path / "mixed.safetensors")
+    args[2:3] = [data, more]
+    args[args.index("--out") + 1] = str(tmp_path / "run2")
+    assert main(args + ["--export", weights]) == 0
+    assert "| synthetic+quadrupeds@tiny | 96 | ? |" in (tmp_path / "docs" / "BENCHMARKS.md").read_text()
+    card = open(weights[:-len(".safetensors")] + ".md").read()
+    assert "synthetic+quadrupeds: 96 absolute" in card and "procedural animals made by our own code" in card
 
 
 def test_weights_roundtrip_without_pickle(tmp_path):
@@ -209,3 +219,53 @@ def test_shipped_weights_match_model_card():
     with torch.no_grad():
         out = model(torch.rand(2, 1, 30, 30), 1.0)
     assert out.shape == (2, 1, 30, 30)
+
+
+def test_marching_tetrahedra_closes_a_sphere_with_outward_normals():
+    from diffumatch.prior.quadrupeds import euler_characteristic, marching_tetrahedra
+
+    h = 0.1
+    axis = np.arange(-1.5, 1.5 + h / 2, h)
+    X, Y, Z = np.meshgrid(axis, axis, axis, indexing="ij")
+    verts, faces = marching_tetrahedra(np.sqrt(X ** 2 + Y ** 2 + Z ** 2) - 1.0, np.full(3, -1.5), h)
+    assert euler_characteristic(faces) == 2  # closed, no handles
+    assert np.allclose(np.linalg.norm(verts, axis=1), 1.0, atol=0.02)
+    a, b, c = verts[faces[:, 0]], verts[faces[:, 1]], verts[faces[:, 2]]
+    volume = np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0
+    assert abs(volume - 4.0 / 3.0 * np.pi) < 0.1  # positive: every triangle faces outwards
+
+
+def test_quadruped_species_are_registered_animals():
+    from diffumatch.prior.data import gt_abs_fmap, shape_basis
+    from diffumatch.prior.quadrupeds import QuadrupedGenerator, euler_characteristic
+
+    gen = QuadrupedGenerator(seed=3, n_verts=600, spacing=0.03)
+    rest, faces, draw = gen.species()
+    assert euler_characteristic(faces) == 2 and faces.max() == len(rest) - 1
+    a, b = draw(), draw()
+    assert a.shape == b.shape == rest.shape and not np.allclose(a, b)
+    extent = rest.max(0) - rest.min(0)
+    assert extent[0] > extent[2] and extent[1] > extent[2]  # long and tall, facing +x, narrow across
+    # posing bends the limbs, not the surface: edge lengths stay within a factor of the rest's
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]]])
+    ratio = np.linalg.norm(a[e[:, 0]] - a[e[:, 1]], axis=1) / np.linalg.norm(rest[e[:, 0]] - rest[e[:, 1]], axis=1)
+    assert np.median(ratio) == pytest.approx(1.0, abs=0.1)
+    ev, m = shape_basis(rest, faces, 20)
+    ev_a, m_a = shape_basis(a, faces, 20)
+    assert np.allclose(gt_abs_fmap(ev, ev, m), np.eye(20), atol=1e-5)
+    C = gt_abs_fmap(ev, ev_a, m_a)
+    # a pose change is near-isometric: each low-frequency function goes to low frequencies
+    # (perhaps to another of a near-equal eigenvalue: the legs' functions swap order)
+    assert ((C[:5, :10] ** 2).sum(1) > 0.8).all()
+
+
+def test_quadruped_dataset_pairs_stay_within_species(tmp_path):
+    from diffumatch.prior.data import build_dataset, dataset_stats, load_dataset
+
+    out = str(tmp_path / "quad.npz")
+    stats = build_dataset("quadrupeds", out, n_shapes=6, n_maps=30, k=10, per_species=3, progress=False,
+                          quadruped_options={"spacing": 0.035, "n_verts": 400})
+    maps = load_dataset(out)
+    # 2 species x 3 shapes: 12 template maps, then all 2 x 3 x 2 ordered pairs within a species
+    assert maps.shape == (24, 10, 10) and stats["n_families"] == 2 and stats["n_maps"] == 24
+    assert dataset_stats(out)["source"] == "quadrupeds" and np.isfinite(maps).all()

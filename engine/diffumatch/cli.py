@@ -195,14 +195,14 @@ def cmd_prior_data(args) -> int:
             raise SystemExit(f"--phenotype wants NAME=LO:HI (e.g. age=0.45:0.95), got '{item}'")
     stats = build_dataset(args.source, args.out, n_shapes=args.shapes, n_maps=args.maps, k=args.k,
                           seed=args.seed, data_root=args.data_root, progress=not args.quiet,
-                          phenotype_ranges=ranges, pose_scale=args.pose_scale)
+                          phenotype_ranges=ranges, pose_scale=args.pose_scale, per_species=args.per_species)
     print(f"wrote {args.out}: {stats['n_maps']} maps of {stats['k']}x{stats['k']} from {stats['n_shapes']} "
           f"{stats['source']} shapes ({stats['n_vertices']} vertices) in {stats['seconds']:.0f} s")
     return 0
 
 
 def cmd_train_prior(args) -> int:
-    from .prior.data import load_dataset
+    from .prior.data import combined_stats, load_dataset
     from .prior.denoiser import DiTConfig
     from .prior.modelcard import write_model_card
     from .prior.train import TrainConfig, train
@@ -210,22 +210,21 @@ def cmd_train_prior(args) -> int:
 
     cfg = TrainConfig(steps=args.steps, batch=args.batch, lr=args.lr, warmup=args.warmup, precond=args.precond,
                       seed=args.seed, dit=DiTConfig(width=args.width, depth=args.depth, heads=args.heads))
-    maps = load_dataset(args.data)
+    maps = np.concatenate([load_dataset(path) for path in args.data])
     result = train(maps, args.out, cfg, progress=not args.quiet, device=args.device)
+    data_stats = combined_stats(args.data)
     st = result["stats"]
     print(f"trained {st['n_parameters']} parameters for {st['steps']} steps in {st['seconds']:.0f} s: "
           f"final loss {st['final_train_loss']:.4f}, held-out {st['heldout_loss']:.4f}")
     command = "diffumatch " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     if args.docs:  # resuming a finished run trains nothing and still records it
         from .bench.report import append_prior_training_row
-        from .prior.data import dataset_stats
 
-        data_stats = dataset_stats(args.data)
         label = data_stats.get("source", "?") + (f"@{args.tag}" if args.tag else "")
         append_prior_training_row(os.path.join(args.docs, "BENCHMARKS.md"), data_stats, st, label, command)
     if args.export:
         sha = save_weights(result["ema"], args.export, cfg.precond, extra={"train_stats": st})
-        write_model_card(args.export, st, data_path=args.data, command=command, sha256=sha)
+        write_model_card(args.export, st, data_stats, command=command, sha256=sha)
         print(f"exported EMA weights to {args.export} (sha256 {sha})")
     return 0
 
@@ -413,21 +412,24 @@ def build_parser() -> argparse.ArgumentParser:
     pr.set_defaults(func=cmd_profile)
 
     pd = sub.add_parser("prior-data", help="build the training set of ground-truth |C| maps for the prior")
-    pd.add_argument("--source", default="anny", choices=["anny", "faust-registrations"])
+    pd.add_argument("--source", default="anny", choices=["anny", "faust-registrations", "quadrupeds"],
+                    help="anny people, the FAUST registrations (research-only), or procedural four-legged animals")
     pd.add_argument("--out", required=True, help="output .npz")
-    pd.add_argument("--shapes", type=int, default=500, help="generated shapes (anny)")
+    pd.add_argument("--shapes", type=int, default=500, help="generated shapes (anny, quadrupeds)")
+    pd.add_argument("--per-species", type=int, default=10, help="quadrupeds: posed shapes of each random species")
     pd.add_argument("--maps", type=int, default=40000, help="total maps (template<->shape, then shape<->shape)")
     pd.add_argument("--k", type=int, default=30)
     pd.add_argument("--seed", type=int, default=0)
     pd.add_argument("--data-root", default=None, help="shared data folder (faust-registrations)")
     pd.add_argument("--phenotype", action="append", metavar="NAME=LO:HI",
                     help="anny: sample this phenotype parameter in [LO, HI] (repeatable; default: adults, moderate build)")
-    pd.add_argument("--pose-scale", type=float, default=None, help="anny: multiply the joint-angle limits (default 1.5)")
+    pd.add_argument("--pose-scale", type=float, default=None,
+                    help="multiply the joint-angle limits (default: anny 1.5, quadrupeds 1)")
     pd.add_argument("-q", "--quiet", action="store_true")
     pd.set_defaults(func=cmd_prior_data)
 
     tp = sub.add_parser("train-prior", help="train the |C| denoiser (EMA, checkpoints, loss log)")
-    tp.add_argument("--data", required=True, help=".npz from prior-data")
+    tp.add_argument("--data", required=True, nargs="+", help=".npz from prior-data (several: trained on together)")
     tp.add_argument("--out", required=True, help="run folder (checkpoint.pt, loss.csv); resumes if present")
     # defaults: TrainConfig's and DiTConfig's, the shipped prior's recipe (its model card)
     train_cfg, dit_cfg = TrainConfig(), DiTConfig()

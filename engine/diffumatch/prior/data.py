@@ -10,9 +10,12 @@ Sources:
   only the body component is kept (eyes and teeth are separate components).
 * ``faust-registrations``: ``FAUST_registrations/shapes/tr_reg_*.ply`` (research-only
   data: for comparison, never for shipped weights).
+* ``quadrupeds`` (licence-clean, our own code): procedural four-legged animals
+  (:mod:`.quadrupeds`), each random species meshed once and posed several times.
 
 Each shape contributes template->shape and shape->template maps, and random
-shape<->shape pairs fill the set up to the requested count.
+shape<->shape pairs within a family of registered shapes fill the set up to the
+requested count.
 """
 from __future__ import annotations
 
@@ -144,11 +147,20 @@ def gt_abs_fmap(evecs_src, evecs_tgt, mass_tgt) -> np.ndarray:
 
 def build_dataset(source: str, out_path: str, n_shapes: int = 400, n_maps: int = 40000, k: int = 30,
                   seed: int = 0, data_root: str | None = None, progress: bool = True,
-                  phenotype_ranges: dict | None = None, pose_scale: float | None = None) -> dict:
+                  phenotype_ranges: dict | None = None, pose_scale: float | None = None,
+                  per_species: int = 10, quadruped_options: dict | None = None) -> dict:
     """Generate shapes, their bases and |C| maps; save ``maps`` (N, k, k) float32 to ``out_path``.
 
+    Shapes come in families that share one connectivity (vertex i <-> vertex i): anny's
+    people and the FAUST registrations are one family, each procedural animal species
+    (``quadrupeds``, :mod:`.quadrupeds`) is its own, of ``per_species`` posed shapes. Each
+    shape gives its family template -> shape and shape -> template maps; random shape <-> shape
+    pairs within a family fill the set up to ``n_maps``.
+
     ``phenotype_ranges`` / ``pose_scale`` (anny only): override :data:`ANNY_PHENOTYPE_RANGES`
-    (merged into it, name -> (lo, hi)) and :data:`ANNY_POSE_SCALE`.
+    (merged into it, name -> (lo, hi)) and :data:`ANNY_POSE_SCALE`; ``pose_scale`` also
+    scales the quadrupeds' joint limits. ``quadruped_options``: further keywords of
+    :class:`~.quadrupeds.QuadrupedGenerator` (``n_verts``, ``spacing``).
 
     Returns a dict of statistics (counts, seconds) also stored in the file.
     """
@@ -156,54 +168,70 @@ def build_dataset(source: str, out_path: str, n_shapes: int = 400, n_maps: int =
 
     t0 = time.perf_counter()
     rng = np.random.default_rng(seed)
+    families = []  # (template verts, faces, iterator of the family's shapes' verts, count)
     if source == "anny":
         gen = AnnyGenerator(seed, phenotype_ranges, pose_scale)
-        faces = gen.faces
-        template = gen.template()
 
-        def shapes():
+        def people():
             left = n_shapes
             while left > 0:
                 b = min(16, left)
                 yield from gen.sample(b)
                 left -= b
+        families.append((gen.template(), gen.faces, people(), n_shapes))
     elif source == "faust-registrations":
         root = os.path.join(data_root or "", "FAUST_registrations", "shapes")
         files = sorted(f for f in os.listdir(root) if re.fullmatch(r"tr_reg_0[0-7]\d\.ply", f))
         loaded = [load_mesh(os.path.join(root, f)) for f in files]
-        faces = np.asarray(loaded[0][1])
-        template = loaded[0][0]
-        loaded = loaded[1:]
-        n_shapes = len(loaded)
+        families.append((loaded[0][0], np.asarray(loaded[0][1]), (v for v, _ in loaded[1:]), len(loaded) - 1))
+    elif source == "quadrupeds":
+        from .quadrupeds import QuadrupedGenerator
 
-        def shapes():
-            for v, _ in loaded:
-                yield v
+        gen = QuadrupedGenerator(seed, pose_scale=1.0 if pose_scale is None else pose_scale,
+                                 **(quadruped_options or {}))
+        n_species = max(1, -(-n_shapes // per_species))
+        def posed(draw, count):
+            for _ in range(count):
+                yield draw()
+        for _ in tqdm(range(n_species), desc="quadruped species", disable=not progress):
+            verts, faces, draw = gen.species()
+            count = min(per_species, n_shapes - len(families) * per_species)
+            families.append((verts, faces, posed(draw, count), count))
     else:
-        raise ValueError(f"unknown prior data source '{source}' (anny, faust-registrations)")
+        raise ValueError(f"unknown prior data source '{source}' (anny, faust-registrations, quadrupeds)")
 
     t_basis = time.perf_counter()
-    tmpl_evecs, tmpl_mass = shape_basis(template, faces, k)
-    bases = []
-    for v in tqdm(shapes(), total=n_shapes, desc=f"{source} shapes", disable=not progress):
-        bases.append(shape_basis(v, faces, k))
+    bases, family_of, maps = [], [], []
+    with tqdm(total=sum(f[3] for f in families), desc=f"{source} shapes", disable=not progress) as bar:
+        for fam, (template, faces, shapes, _) in enumerate(families):
+            tmpl_evecs, tmpl_mass = shape_basis(template, faces, k)
+            for v in shapes:
+                ev, m = shape_basis(v, faces, k)
+                bases.append((ev, m))
+                family_of.append(fam)
+                maps.append(gt_abs_fmap(tmpl_evecs, ev, m))  # template <-> shape, both directions
+                maps.append(gt_abs_fmap(ev, tmpl_evecs, tmpl_mass))
+                bar.update()
     t_basis = time.perf_counter() - t_basis
-    maps = []
-    for ev, m in bases:  # template <-> shape, both directions
-        maps.append(gt_abs_fmap(tmpl_evecs, ev, m))
-        maps.append(gt_abs_fmap(ev, tmpl_evecs, tmpl_mass))
-    n_pair = max(n_maps - len(maps), 0)
-    n_pair = min(n_pair, len(bases) * (len(bases) - 1))
-    a = rng.integers(0, len(bases), size=4 * n_pair + 16)
-    b = rng.integers(0, len(bases), size=4 * n_pair + 16)
-    pairs = list(dict.fromkeys((int(x), int(y)) for x, y in zip(a, b) if x != y))[:n_pair]
-    for x, y in tqdm(pairs, desc="shape<->shape maps", disable=not progress):
+    family_of = np.asarray(family_of)
+    members = [np.flatnonzero(family_of == fam) for fam in range(len(families))]
+    n_possible = sum(len(m) * (len(m) - 1) for m in members)
+    n_pair = min(max(n_maps - len(maps), 0), n_possible)
+    pairs: dict = {}  # ordered (x, y) within a family, in draw order
+    while len(pairs) < n_pair:
+        for x in rng.integers(0, len(bases), size=4 * (n_pair - len(pairs)) + 16):
+            mates = members[family_of[x]]
+            y = int(mates[rng.integers(0, len(mates))])
+            if y != x:
+                pairs.setdefault((int(x), y), None)
+    for x, y in tqdm(list(pairs)[:n_pair], desc="shape<->shape maps", disable=not progress):
         maps.append(gt_abs_fmap(bases[x][0], bases[y][0], bases[y][1]))
     maps = np.stack(maps)
     stats = {"source": source, "n_shapes": len(bases), "n_maps": int(len(maps)), "k": k, "seed": seed,
              "phenotype_ranges": json.dumps(gen.phenotype_ranges) if source == "anny" else "",
-             "pose_scale": gen.pose_scale if source == "anny" else 0.0,
-             "n_vertices": int(len(template)), "seconds": time.perf_counter() - t0,
+             "pose_scale": gen.pose_scale if source in ("anny", "quadrupeds") else 0.0,
+             "n_families": len(families),
+             "n_vertices": int(np.mean([len(f[0]) for f in families])), "seconds": time.perf_counter() - t0,
              "seconds_bases": t_basis}
     atomic_save_npz(out_path, maps=maps, **{f"stat_{key}": np.asarray(v) for key, v in stats.items()})
     return stats
@@ -213,6 +241,20 @@ def dataset_stats(path: str) -> dict:
     """The statistics :func:`build_dataset` stored beside the maps (source, counts, seconds...)."""
     with np.load(path, allow_pickle=False) as d:
         return {key[5:]: d[key].item() for key in d.files if key.startswith("stat_")}
+
+
+def combined_stats(paths: list[str]) -> dict:
+    """The statistics of several data sets trained on together: sources joined by '+',
+    counts and seconds summed (the first set's other fields)."""
+    parts = [dataset_stats(p) for p in paths]
+    out = dict(parts[0])
+    if len(parts) > 1:
+        out["source"] = "+".join(dict.fromkeys(str(p.get("source", "?")) for p in parts))
+        for key in ("n_maps", "n_shapes", "seconds"):
+            if all(key in p for p in parts):
+                out[key] = sum(p[key] for p in parts)
+        out["n_vertices"] = "/".join(str(p.get("n_vertices", "?")) for p in parts)
+    return out
 
 
 def load_dataset(path: str) -> np.ndarray:

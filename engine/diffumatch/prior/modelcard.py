@@ -5,22 +5,22 @@ import datetime as _dt
 import json
 import os
 
-import numpy as np
 
 
-def write_model_card(weights_path: str, stats: dict, data_path: str, command: str, sha256: str) -> str:
-    """Write ``<weights>.md``: data source and count, architecture, steps, losses, date, command, hash."""
-    data_stats = {}
-    try:
-        with np.load(data_path, allow_pickle=False) as d:
-            data_stats = {k[5:]: d[k].item() for k in d.files if k.startswith("stat_")}
-    except (OSError, ValueError, KeyError):
-        pass
-    source = data_stats.get("source", "unknown")
-    licence = {
-        "anny": "anny body model (PyPI `anny`): Apache-2.0 code, CC0 MakeHuman assets - may be shipped",
-        "faust-registrations": "FAUST registrations: research-only - NEVER ship these weights",
-    }.get(source, "unknown")
+LICENCES = {
+    "anny": "anny body model (PyPI `anny`): Apache-2.0 code, CC0 MakeHuman assets - may be shipped",
+    "quadrupeds": "procedural animals made by our own code (`prior/quadrupeds.py`, GPL-3.0-or-later) - may be shipped",
+    "faust-registrations": "FAUST registrations: research-only - NEVER ship these weights",
+}
+
+
+def write_model_card(weights_path: str, stats: dict, data_stats: dict, command: str, sha256: str) -> str:
+    """Write ``<weights>.md``: data source and count, architecture, steps, losses, date, command, hash.
+
+    ``data_stats``: the training data's statistics (:func:`~.data.combined_stats`); a source
+    joined by '+' lists each part's licence."""
+    source = str(data_stats.get("source", "unknown"))
+    licence = "; ".join(LICENCES.get(part, f"{part}: unknown") for part in source.split("+"))
     card = f"""# DiffuMatch spectral prior: {os.path.basename(weights_path)}
 
 | field | value |
