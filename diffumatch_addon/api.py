@@ -16,7 +16,7 @@ class DiffuMatchError(RuntimeError):
 
 def match(source, target, *, mode: str = "fast", uv=True, color=False, vertex_groups: bool = False,
           arap: bool = False, arap_iterations: int = 20, iterations: int = 50, align: str = "auto", seed: int = 0,
-          device: str = "DEFAULT", method: str = "") -> list[str]:
+          device: str = "DEFAULT", method: str = "", prior: str = "people") -> list[str]:
     """Match ``source`` to ``target`` (objects or names) and write the results onto ``target``.
 
     Args:
@@ -27,6 +27,7 @@ def match(source, target, *, mode: str = "fast", uv=True, color=False, vertex_gr
             overrides it with an engine method name.
         iterations: optimisation steps of the full mode.
         align: "auto" (estimate a rigid rotation of the source first) or "none".
+        prior: the learned prior of the "learned" and "full" modes: "people" or "people-animals".
     Returns:
         What was created (e.g. ``["UV map 'DiffuMatch_UV'"]``).
     Raises:
@@ -41,7 +42,7 @@ def match(source, target, *, mode: str = "fast", uv=True, color=False, vertex_gr
                   uv_map=uv if isinstance(uv, str) else "", transfer_color=bool(color),
                   color_attribute=color if isinstance(color, str) else "", transfer_vertex_groups=vertex_groups,
                   arap=arap, arap_iterations=arap_iterations, iterations=iterations, align=align.upper(), seed=seed,
-                  device=device, method=method)
+                  device=device, method=method, prior=prior)
     try:
         result = bpy.ops.diffumatch.match_selected("EXEC_DEFAULT", **kwargs)
     except RuntimeError as exc:  # the operator's ERROR report

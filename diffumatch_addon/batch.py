@@ -32,6 +32,8 @@ def parse(argv):
     p.add_argument("--mode", default="fast", choices=["fast", "learned", "full"])
     p.add_argument("--method", default="", help="an engine method name overriding --mode")
     p.add_argument("--iterations", type=int, default=50, help="optimisation steps of --mode full")
+    p.add_argument("--prior", default="people", choices=["people", "people-animals"],
+                   help="the learned prior of --mode learned / full")
     p.add_argument("--align", default="auto", choices=["auto", "none"],
                    help="rigid pre-alignment of the source (default auto)")
     p.add_argument("--seed", type=int, default=0)
@@ -86,7 +88,7 @@ def main(argv) -> int:
             created = dm.match(source, target, mode=args.mode, method=args.method, uv=uv, color=colors,
                                vertex_groups=args.vertex_groups, arap=args.arap,
                                arap_iterations=args.arap_iterations, iterations=args.iterations, align=args.align, seed=args.seed,
-                               device=args.device)
+                               device=args.device, prior=args.prior)
         except dm.DiffuMatchError as exc:
             print(f"diffumatch batch: error: {exc}", file=sys.stderr)
             return 1

@@ -18,9 +18,14 @@ from . import exchange, runner
 from .exchange import InputError
 
 MODES = [("fast", "Fast", "Axiomatic zero-shot matching (resolvent mask): no learned weights, seconds per pair"),
-         ("learned", "Fast, Learned Mask", "The quick mode with the mask distilled from the learned prior of "
-          "people: better on human characters, worse on animals; seconds per pair"),
+         ("learned", "Fast, Learned Mask", "The quick mode with the mask distilled from the learned prior "
+          "(Advanced: People, or People and Animals for animals); seconds per pair"),
          ("full", "Full", "Full DiffuMatch with the learned spectral prior (slower, more robust)")]
+#: the engine's shipped priors (diffumatch.prior.weights.SHIPPED_PRIORS)
+PRIORS = [("people", "People", "Learned from people: best on human characters"),
+          ("people-animals", "People and Animals",
+           "Learned from people and procedural four-legged animals: for animals (cats, dogs, horses), "
+           "slightly worse on people")]
 DEVICE_ITEMS = [("DEFAULT", "Default", "The device set in the add-on preferences"),
                 ("cpu", "CPU", ""), ("cuda", "CUDA", ""), ("mps", "Apple GPU", "")]
 
@@ -165,7 +170,7 @@ class MatchJob:
             job = {"format": 1, "source": "source.npz", "target": "target.npz", "output": "result.npz",
                    "source_name": self.source.name, "target_name": self.target.name,
                    "mode": op.method or op.mode, "seed": op.seed, "device": device, "cache_dir": cache,
-                   "iterations": op.iterations, "align": op.align.lower(),
+                   "iterations": op.iterations, "align": op.align.lower(), "prior": op.prior,
                    "transfer": {"uv": bool(plan["uv"]), "color": plan["color_domain"],
                                 "vertex_groups": plan["vertex_groups"]},
                    "arap": {"enabled": bool(plan["arap"]), "iterations": op.arap_iterations}}
@@ -252,13 +257,15 @@ def _settings_props() -> dict:
         items=[("AUTO", "Auto", "Estimate a rigid rotation of the source first, for meshes that are not oriented "
                                 "alike (in Full mode by short trial runs: slower)"),
                ("NONE", "None", "Trust the objects' world orientation")])
+    ann["prior"] = bpy.props.EnumProperty(name="Learned Prior", items=PRIORS, default="people",
+                                          description="The learned prior of the Learned Mask and Full modes")
     ann["seed"] = bpy.props.IntProperty(name="Seed", default=0, min=0, description="Seed of the random features")
     ann["device"] = bpy.props.EnumProperty(name="Device", items=DEVICE_ITEMS, default="DEFAULT")
     return ann
 
 
 SETTING_NAMES = ("mode", "transfer_uv", "uv_map", "transfer_color", "color_attribute", "transfer_vertex_groups",
-                 "arap", "arap_iterations", "iterations", "align", "seed", "device")
+                 "arap", "arap_iterations", "iterations", "align", "prior", "seed", "device")
 
 
 class DIFFUMATCH_PG_settings(bpy.types.PropertyGroup):

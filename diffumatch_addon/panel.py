@@ -78,6 +78,7 @@ class DIFFUMATCH_PT_advanced(bpy.types.Panel):
         layout = self.layout
         layout.use_property_split = True
         layout.prop(s, "iterations")
+        layout.prop(s, "prior")
         layout.prop(s, "align")
         layout.prop(s, "arap_iterations")
         layout.prop(s, "seed")

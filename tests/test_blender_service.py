@@ -200,3 +200,14 @@ def test_service_full_mode_aligns_by_probe_runs_when_asked(tmp_path):
     job, _, _ = write_job(str(tmp_path), mode="full", align="sideways")
     r, lines = run_service(job)
     assert r.returncode == 2 and "align" in lines[-1]["error"] and lines[-1]["kind"] == "bad_input"
+
+
+def test_service_runs_a_named_prior_and_refuses_an_unknown_one(tmp_path):
+    pytest.importorskip("safetensors")
+    job, _, tgt = write_job(str(tmp_path), mode="learned", prior="people-animals", arap={"enabled": False})
+    r, lines = run_service(job, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert np.load(tmp_path / "result.npz", allow_pickle=False)["p2p"].shape == (len(tgt["verts"]),)
+    job, _, _ = write_job(str(tmp_path), mode="learned", prior="horses")
+    r, lines = run_service(job)
+    assert r.returncode == 2 and "prior" in lines[-1]["error"] and lines[-1]["kind"] == "bad_input"

@@ -205,17 +205,22 @@ def test_gaussian_prior_is_the_closed_form_posterior_mean(tmp_path):
 SHIPPED = os.path.join(os.path.dirname(__file__), "..", "engine", "diffumatch", "prior", "weights")
 
 
-def test_shipped_weights_match_model_card():
-    from diffumatch.prior.weights import DEFAULT_WEIGHTS, load_prior, sha256_of
+@pytest.mark.parametrize("name", ["people", "people-animals"])
+def test_shipped_weights_match_model_card(name):
+    from diffumatch.prior.weights import DEFAULT_WEIGHTS, SHIPPED_PRIORS, load_prior, prior_file, sha256_of
 
-    if not os.path.exists(DEFAULT_WEIGHTS):
-        pytest.fail(f"shipped prior weights missing: {DEFAULT_WEIGHTS}")
-    card = open(os.path.splitext(DEFAULT_WEIGHTS)[0] + ".md").read()
+    path = prior_file(name)
+    assert path == SHIPPED_PRIORS[name] and prior_file(None) == DEFAULT_WEIGHTS == SHIPPED_PRIORS["people"]
+    if not os.path.exists(path):
+        pytest.fail(f"shipped prior weights missing: {path}")
+    card = open(os.path.splitext(path)[0] + ".md").read()
     sha = re.search(r"SHA-256 \| `([0-9a-f]{64})`", card).group(1)
-    assert sha == sha256_of(DEFAULT_WEIGHTS)
-    assert os.path.getsize(DEFAULT_WEIGHTS) < 20 * 2**20
+    assert sha == sha256_of(path)
+    assert os.path.getsize(path) < 20 * 2**20
     assert "anny" in card and "NEVER ship" not in card
-    model = load_prior()
+    if name == "people-animals":
+        assert "quadrupeds" in card and "procedural animals made by our own code" in card
+    model = load_prior(name)
     with torch.no_grad():
         out = model(torch.rand(2, 1, 30, 30), 1.0)
     assert out.shape == (2, 1, 30, 30)

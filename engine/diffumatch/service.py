@@ -16,6 +16,7 @@ Job file (JSON; paths relative to the job file's folder)::
      "iterations": 50,                    # full mode: zero-shot optimisation steps (optional)
      "align": "auto" | "none",            # rigid pre-alignment of the source (optional, default none)
      "mirror_check": true,                # replace a mirrored map (optional, default true)
+     "prior": "people",                   # a shipped prior's name (optional; prior.weights.SHIPPED_PRIORS)
      "zoomout_samples": 1500,             # ZoomOut's intermediate maps on this many target samples
                                           # (optional, default ZOOMOUT_SAMPLES; 0: exact)
      "transfer": {"uv": true, "color": "POINT" | "CORNER" | null, "vertex_groups": ["Arm", ...]},
@@ -247,6 +248,7 @@ def run_job(job: dict, progress: Progress) -> dict:
     from .mesh import MeshError
     from .outputs.proxy import DEFAULT_BUDGET, match_large
     from .pipeline import Cancelled, MatchSettings
+    from .prior.weights import SHIPPED_PRIORS
     from .spectral import atomic_save_npz
 
     method = resolve_method(str(job["mode"]))
@@ -259,6 +261,9 @@ def run_job(job: dict, progress: Progress) -> dict:
     settings.align = str(job.get("align") or "none")
     settings.mirror_check = bool(job.get("mirror_check", True))
     settings.zoomout_samples = int(job.get("zoomout_samples", ZOOMOUT_SAMPLES))
+    settings.prior_path = str(job.get("prior") or "people")
+    if settings.prior_path not in SHIPPED_PRIORS:
+        raise ServiceError(f"prior must be one of {', '.join(SHIPPED_PRIORS)}, not '{settings.prior_path}'", "bad_input")
     if settings.zoomout_samples < 0:
         raise ServiceError("zoomout_samples must be 0 (exact) or a sample count", "bad_input")
     if settings.align not in ("auto", "none"):

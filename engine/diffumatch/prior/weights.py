@@ -11,6 +11,20 @@ from .precond import build_model
 
 WEIGHTS_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "weights")
 DEFAULT_WEIGHTS = os.path.join(WEIGHTS_DIR, "prior_anny.safetensors")
+#: the shipped priors by name (each file has a model card beside it): ``people`` learned from
+#: anny's people (the default); ``people-animals`` from the same people and as many maps of
+#: procedural four-legged animals (prior/quadrupeds.py), for animals (docs/BENCHMARKS.md,
+#: "Procedural quadrupeds")
+SHIPPED_PRIORS = {"people": DEFAULT_WEIGHTS,
+                  "people-animals": os.path.join(WEIGHTS_DIR, "prior_anny_quadrupeds.safetensors")}
+
+
+def prior_file(name_or_path: str | None) -> str:
+    """The weights file of a shipped prior's name (:data:`SHIPPED_PRIORS`), or the path itself
+    (None: the default)."""
+    if not name_or_path:
+        return DEFAULT_WEIGHTS
+    return SHIPPED_PRIORS.get(name_or_path, name_or_path)
 
 
 def save_weights(model, path: str, precond: str, extra: dict | None = None) -> str:
@@ -37,7 +51,8 @@ def sha256_of(path: str) -> str:
 
 
 def load_prior(path: str | None = None, device: str = "cpu"):
-    """The preconditioned denoiser ``D(x, sigma)`` from a safetensors file (default: the shipped one).
+    """The preconditioned denoiser ``D(x, sigma)`` from a safetensors file or a shipped prior's
+    name (:func:`prior_file`; default: the ``people`` prior).
 
     A ``.npz`` of training maps (from ``prior-data``) gives the diagnostic
     :class:`~diffumatch.prior.gaussian.GaussianMapPrior` fitted to them instead.
@@ -45,7 +60,7 @@ def load_prior(path: str | None = None, device: str = "cpu"):
     """
     from safetensors import safe_open
 
-    path = path or DEFAULT_WEIGHTS
+    path = prior_file(path)
     if not os.path.exists(path):
         raise FileNotFoundError(f"prior weights not found: {path} (train them with 'diffumatch train-prior')")
     if path.endswith(".npz"):
