@@ -119,7 +119,7 @@ BODY_RANGES = {
     "head_radius": (0.06, 0.13),
     "tail": (0.15, 0.9),          # tail length
     "tail_radius": (0.015, 0.05),
-    "ears": (0.0, 0.12),          # ear length (0: none)
+    "ears": (0.0, 0.12),          # ear length (none below 0.03)
 }
 
 
@@ -183,8 +183,8 @@ class BodyPlan:
         self.bones = bones
 
     def capsule_distances(self, points: np.ndarray) -> np.ndarray:
-        """(n, B) distance from each point to each bone's tapered capsule (negative inside),
-        and the same in the bones' own frames is what the skinning weights use."""
+        """(n, B) distance from each point (n, 3) to each bone's tapered capsule (negative
+        inside): the surface's field and the skinning weights both come from it."""
         d = np.empty((len(points), len(self.bones)))
         for j, b in enumerate(self.bones):
             axis = b.tail - b.head
