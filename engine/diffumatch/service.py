@@ -55,9 +55,10 @@ EXIT_CODES = {"internal": 1, "bad_input": 2, "missing_dependency": 3, "cancelled
 #: in by adding their name to pipeline.METHODS / MODE_ALIASES (then a mode of that name
 #: works directly) or by listing it here. The add-on's Fast is the resolvent-mask
 #: pipeline, which knows nothing of any shape class; its Learned Mask mode is the engine's
-#: ``fast`` (the mask distilled from a prior of people): on all pairs (docs/BENCHMARKS.md)
-#: better on people (FAUST_r 2.35 against 3.17), worse on animals (TOSCA_r 10.44 against 9.32
-#: as given, 7.78 against 7.15 with --align auto).
+#: ``fast``, the mask distilled from the job's ``prior``: ``people`` is better on people
+#: (FAUST_r 2.35 against 3.17, all pairs), ``people-animals`` on animals (TOSCA_r 3.46 against
+#: 4.88 for ``people`` and 4.75 for the resolvent mask, sources pre-aligned; docs/BENCHMARKS.md,
+#: "Procedural quadrupeds").
 SERVICE_MODES = {
     "fast": ("ini-zoomout-resolvent",),
     "learned": ("ini-zoomout-diffmask",),
