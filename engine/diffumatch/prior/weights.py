@@ -12,7 +12,7 @@ from .precond import build_model
 WEIGHTS_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "weights")
 DEFAULT_WEIGHTS = os.path.join(WEIGHTS_DIR, "prior_anny.safetensors")
 #: the shipped priors by name (each file has a model card beside it): ``people`` learned from
-#: anny's people (the default); ``people-animals`` from the same people and as many maps of
+#: anny's people (the default); ``people-animals`` from the same people and half as many maps of
 #: procedural four-legged animals (prior/quadrupeds.py), for animals (docs/BENCHMARKS.md,
 #: "Procedural quadrupeds")
 SHIPPED_PRIORS = {"people": DEFAULT_WEIGHTS,
