@@ -227,7 +227,8 @@ def test_shipped_weights_match_model_card(name):
 
 
 def test_marching_tetrahedra_closes_a_sphere_with_outward_normals():
-    from diffumatch.prior.quadrupeds import euler_characteristic, marching_tetrahedra
+    from diffumatch.mesh import euler_characteristic
+    from diffumatch.prior.quadrupeds import marching_tetrahedra
 
     h = 0.1
     axis = np.arange(-1.5, 1.5 + h / 2, h)
@@ -242,7 +243,8 @@ def test_marching_tetrahedra_closes_a_sphere_with_outward_normals():
 
 def test_quadruped_species_are_registered_animals():
     from diffumatch.prior.data import gt_abs_fmap, shape_basis
-    from diffumatch.prior.quadrupeds import QuadrupedGenerator, euler_characteristic
+    from diffumatch.mesh import euler_characteristic
+    from diffumatch.prior.quadrupeds import QuadrupedGenerator
 
     gen = QuadrupedGenerator(seed=3, n_verts=600, spacing=0.03)
     rest, faces, draw = gen.species()

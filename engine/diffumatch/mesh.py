@@ -115,14 +115,26 @@ def farthest_point_samples(verts: np.ndarray, n: int, start: int = 0) -> np.ndar
     return idx
 
 
+def unique_edges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The undirected edges of triangles (m, 3): (edges (e, 2) sorted pairs, inverse (3m,)): the
+    edge of each face's sides (01, 12, 20), all first sides first."""
+    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    uniq, inv = np.unique(edges, axis=0, return_inverse=True)
+    return uniq, inv.reshape(-1)
+
+
+def euler_characteristic(faces: np.ndarray) -> int:
+    """V - E + F of a triangle mesh's used vertices: 2 for a closed surface without handles."""
+    return int(len(np.unique(faces)) - len(unique_edges(faces)[0]) + len(faces))
+
+
 def midpoint_subdivision(verts: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """1-to-4 split of every triangle at its edge midpoints (new points lie on the surface).
 
     Returns (verts (n + e, 3): the input vertices, then one midpoint per unique edge;
     faces (4m, 3), consistently oriented with the input).
     """
-    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
-    uniq, inv = np.unique(edges, axis=0, return_inverse=True)
+    uniq, inv = unique_edges(faces)
     m = inv.reshape(3, -1) + len(verts)  # midpoints of the edges (01, 12, 20) of each face
     a, b, c = faces[:, 0], faces[:, 1], faces[:, 2]
     new_f = np.concatenate([np.stack([a, m[0], m[2]], 1), np.stack([b, m[1], m[0]], 1),

@@ -189,13 +189,14 @@ def build_dataset(source: str, out_path: str, n_shapes: int = 400, n_maps: int =
 
         gen = QuadrupedGenerator(seed, pose_scale=1.0 if pose_scale is None else pose_scale,
                                  **(quadruped_options or {}))
-        n_species = max(1, -(-n_shapes // per_species))
         def posed(draw, count):
             for _ in range(count):
                 yield draw()
-        for _ in tqdm(range(n_species), desc="quadruped species", disable=not progress):
+
+        n_species = max(1, -(-n_shapes // per_species))
+        for i in tqdm(range(n_species), desc="quadruped species", disable=not progress):
             verts, faces, draw = gen.species()
-            count = min(per_species, n_shapes - len(families) * per_species)
+            count = min(per_species, n_shapes - i * per_species)  # the last species may have fewer
             families.append((verts, faces, posed(draw, count), count))
     else:
         raise ValueError(f"unknown prior data source '{source}' (anny, faust-registrations, quadrupeds)")

@@ -5,8 +5,6 @@ import datetime as _dt
 import json
 import os
 
-
-
 LICENCES = {
     "anny": "anny body model (PyPI `anny`): Apache-2.0 code, CC0 MakeHuman assets - may be shipped",
     "quadrupeds": "procedural animals made by our own code (`prior/quadrupeds.py`, GPL-3.0-or-later) - may be shipped",

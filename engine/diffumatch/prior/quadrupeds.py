@@ -21,6 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..mesh import decimate, euler_characteristic
+
 # the six tetrahedra of a cube that all share its main diagonal (corner 0 to corner 6); with
 # the same split in every cube, neighbouring cubes cut their shared face the same way
 _CUBE_CORNERS = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1]])
@@ -86,12 +88,6 @@ def marching_tetrahedra(values: np.ndarray, origin: np.ndarray, spacing: float) 
     faces[flip] = faces[flip][:, ::-1]
     faces = faces[(faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])]
     return verts, faces
-
-
-def euler_characteristic(faces: np.ndarray) -> int:
-    """V - E + F of a triangle mesh's used vertices: 2 for a closed surface without handles."""
-    edges = np.unique(np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), 1), axis=0)
-    return int(len(np.unique(faces)) - len(edges) + len(faces))
 
 
 @dataclass
@@ -202,7 +198,6 @@ class BodyPlan:
     def rest_mesh(self, spacing: float = 0.018, n_verts: int = 3000) -> tuple[np.ndarray, np.ndarray]:
         """The animal's surface in the rest pose: (verts (n, 3), faces (m, 3)), one component,
         decimated to about ``n_verts`` vertices."""
-        from ..mesh import decimate
         from .data import largest_component
 
         ends = np.array([e for b in self.bones for e in (b.head, b.tail)])
