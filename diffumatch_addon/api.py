@@ -16,7 +16,7 @@ class DiffuMatchError(RuntimeError):
 
 def match(source, target, *, mode: str = "fast", uv=True, color=False, vertex_groups: bool = False,
           arap: bool = False, arap_iterations: int = 20, iterations: int = 50, align: str = "auto", seed: int = 0,
-          device: str = "DEFAULT", method: str = "", prior: str = "people") -> list[str]:
+          device: str = "DEFAULT", method: str = "", prior: str = "people-animals") -> list[str]:
     """Match ``source`` to ``target`` (objects or names) and write the results onto ``target``.
 
     Args:
@@ -27,7 +27,7 @@ def match(source, target, *, mode: str = "fast", uv=True, color=False, vertex_gr
             overrides it with an engine method name.
         iterations: optimisation steps of the full mode.
         align: "auto" (estimate a rigid rotation of the source first) or "none".
-        prior: the learned prior of the "learned" and "full" modes: "people" or "people-animals".
+        prior: the learned prior of the "learned" and "full" modes: "people-animals" (default) or "people".
     Returns:
         What was created (e.g. ``["UV map 'DiffuMatch_UV'"]``).
     Raises:

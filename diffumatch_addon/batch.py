@@ -32,7 +32,7 @@ def parse(argv):
     p.add_argument("--mode", default="fast", choices=["fast", "learned", "full"])
     p.add_argument("--method", default="", help="an engine method name overriding --mode")
     p.add_argument("--iterations", type=int, default=50, help="optimisation steps of --mode full")
-    p.add_argument("--prior", default="people", choices=["people", "people-animals"],
+    p.add_argument("--prior", default="people-animals", choices=["people-animals", "people"],
                    help="the learned prior of --mode learned / full")
     p.add_argument("--align", default="auto", choices=["auto", "none"],
                    help="rigid pre-alignment of the source (default auto)")

@@ -19,13 +19,12 @@ from .exchange import InputError
 
 MODES = [("fast", "Fast", "Axiomatic zero-shot matching (resolvent mask): no learned weights, seconds per pair"),
          ("learned", "Fast, Learned Mask", "The quick mode with the mask distilled from the learned prior "
-          "(Advanced: People, or People and Animals for animals); seconds per pair"),
+          "(Advanced: People and Animals, or People); seconds per pair"),
          ("full", "Full", "Full DiffuMatch with the learned spectral prior (slower, more robust)")]
 #: the engine's shipped priors (diffumatch.prior.weights.SHIPPED_PRIORS)
-PRIORS = [("people", "People", "Learned from people: best on human characters"),
-          ("people-animals", "People and Animals",
-           "Learned from people and procedural four-legged animals: for animals (cats, dogs, horses), "
-           "slightly worse on people")]
+PRIORS = [("people-animals", "People and Animals",
+           "Learned from people and procedural four-legged animals: for characters and animals alike"),
+          ("people", "People", "Learned from people alone (the earlier default)")]
 DEVICE_ITEMS = [("DEFAULT", "Default", "The device set in the add-on preferences"),
                 ("cpu", "CPU", ""), ("cuda", "CUDA", ""), ("mps", "Apple GPU", "")]
 
@@ -257,7 +256,7 @@ def _settings_props() -> dict:
         items=[("AUTO", "Auto", "Estimate a rigid rotation of the source first, for meshes that are not oriented "
                                 "alike (in Full mode by short trial runs: slower)"),
                ("NONE", "None", "Trust the objects' world orientation")])
-    ann["prior"] = bpy.props.EnumProperty(name="Learned Prior", items=PRIORS, default="people",
+    ann["prior"] = bpy.props.EnumProperty(name="Learned Prior", items=PRIORS, default="people-animals",
                                           description="The learned prior of the Learned Mask and Full modes")
     ann["seed"] = bpy.props.IntProperty(name="Seed", default=0, min=0, description="Seed of the random features")
     ann["device"] = bpy.props.EnumProperty(name="Device", items=DEVICE_ITEMS, default="DEFAULT")

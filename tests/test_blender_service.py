@@ -204,7 +204,7 @@ def test_service_full_mode_aligns_by_probe_runs_when_asked(tmp_path):
 
 def test_service_runs_a_named_prior_and_refuses_an_unknown_one(tmp_path):
     pytest.importorskip("safetensors")
-    job, _, tgt = write_job(str(tmp_path), mode="learned", prior="people-animals", arap={"enabled": False})
+    job, _, tgt = write_job(str(tmp_path), mode="learned", prior="people", arap={"enabled": False})
     r, lines = run_service(job, timeout=300)
     assert r.returncode == 0, r.stdout + r.stderr
     assert np.load(tmp_path / "result.npz", allow_pickle=False)["p2p"].shape == (len(tgt["verts"]),)

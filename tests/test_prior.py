@@ -207,10 +207,11 @@ SHIPPED = os.path.join(os.path.dirname(__file__), "..", "engine", "diffumatch", 
 
 @pytest.mark.parametrize("name", ["people", "people-animals"])
 def test_shipped_weights_match_model_card(name):
-    from diffumatch.prior.weights import DEFAULT_WEIGHTS, SHIPPED_PRIORS, load_prior, prior_file, sha256_of
+    from diffumatch.prior.weights import (DEFAULT_PRIOR, DEFAULT_WEIGHTS, SHIPPED_PRIORS, load_prior, prior_file,
+                                          sha256_of)
 
     path = prior_file(name)
-    assert path == SHIPPED_PRIORS[name] and prior_file(None) == DEFAULT_WEIGHTS == SHIPPED_PRIORS["people"]
+    assert path == SHIPPED_PRIORS[name] and prior_file(None) == DEFAULT_WEIGHTS == SHIPPED_PRIORS[DEFAULT_PRIOR]
     if not os.path.exists(path):
         pytest.fail(f"shipped prior weights missing: {path}")
     card = open(os.path.splitext(path)[0] + ".md").read()

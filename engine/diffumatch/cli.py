@@ -283,7 +283,7 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--zoomout-samples", type=int, default=None,
                         help="target vertices sampled for the intermediate ZoomOut point maps (0: all vertices)")
         sp.add_argument("--lam", type=float, default=None, help="mask weight lambda (overrides the method default)")
-        sp.add_argument("--prior", default=None, help="the learned prior of the fast/full modes: a shipped one's name (people, the default; people-animals) or a .safetensors file; a prior-data .npz gives the diagnostic per-entry Gaussian prior fitted to its maps")
+        sp.add_argument("--prior", default=None, help="the learned prior of the fast/full modes: a shipped one's name (people-animals, the default; people) or a .safetensors file; a prior-data .npz gives the diagnostic per-entry Gaussian prior fitted to its maps")
         sp.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
         sp.add_argument("--mask-estimator", default=None, choices=list(ESTIMATORS),
                         help="how the distilled M^2 becomes mask weights (fast/full modes)")

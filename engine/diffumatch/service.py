@@ -16,7 +16,8 @@ Job file (JSON; paths relative to the job file's folder)::
      "iterations": 50,                    # full mode: zero-shot optimisation steps (optional)
      "align": "auto" | "none",            # rigid pre-alignment of the source (optional, default none)
      "mirror_check": true,                # replace a mirrored map (optional, default true)
-     "prior": "people",                   # a shipped prior's name (optional; prior.weights.SHIPPED_PRIORS)
+     "prior": "people-animals",           # a shipped prior's name (optional, default
+                                          # prior.weights.DEFAULT_PRIOR; SHIPPED_PRIORS)
      "zoomout_samples": 1500,             # ZoomOut's intermediate maps on this many target samples
                                           # (optional, default ZOOMOUT_SAMPLES; 0: exact)
      "transfer": {"uv": true, "color": "POINT" | "CORNER" | null, "vertex_groups": ["Arm", ...]},
@@ -55,10 +56,9 @@ EXIT_CODES = {"internal": 1, "bad_input": 2, "missing_dependency": 3, "cancelled
 #: in by adding their name to pipeline.METHODS / MODE_ALIASES (then a mode of that name
 #: works directly) or by listing it here. The add-on's Fast is the resolvent-mask
 #: pipeline, which knows nothing of any shape class; its Learned Mask mode is the engine's
-#: ``fast``, the mask distilled from the job's ``prior``: ``people`` is better on people
-#: (FAUST_r 2.35 against 3.17, all pairs), ``people-animals`` on animals (TOSCA_r 3.46 against
-#: 4.88 for ``people`` and 4.75 for the resolvent mask, sources pre-aligned; docs/BENCHMARKS.md,
-#: "Procedural quadrupeds").
+#: ``fast``, the mask distilled from the job's ``prior`` (default ``people-animals``: on all
+#: pairs FAUST_r 2.32, SCAPE_a 6.15 and TOSCA_r 3.68 against 3.17, 8.06 and 4.75 for the
+#: resolvent mask, sources pre-aligned; docs/BENCHMARKS.md, "Procedural quadrupeds").
 SERVICE_MODES = {
     "fast": ("ini-zoomout-resolvent",),
     "learned": ("ini-zoomout-diffmask",),
@@ -249,7 +249,7 @@ def run_job(job: dict, progress: Progress) -> dict:
     from .mesh import MeshError
     from .outputs.proxy import DEFAULT_BUDGET, match_large
     from .pipeline import Cancelled, MatchSettings
-    from .prior.weights import SHIPPED_PRIORS
+    from .prior.weights import DEFAULT_PRIOR, SHIPPED_PRIORS
     from .spectral import atomic_save_npz
 
     method = resolve_method(str(job["mode"]))
@@ -262,7 +262,7 @@ def run_job(job: dict, progress: Progress) -> dict:
     settings.align = str(job.get("align") or "none")
     settings.mirror_check = bool(job.get("mirror_check", True))
     settings.zoomout_samples = int(job.get("zoomout_samples", ZOOMOUT_SAMPLES))
-    settings.prior_path = str(job.get("prior") or "people")
+    settings.prior_path = str(job.get("prior") or DEFAULT_PRIOR)
     if settings.prior_path not in SHIPPED_PRIORS:
         raise ServiceError(f"prior must be one of {', '.join(SHIPPED_PRIORS)}, not '{settings.prior_path}'", "bad_input")
     if settings.zoomout_samples < 0:

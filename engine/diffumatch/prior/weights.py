@@ -10,13 +10,14 @@ from .denoiser import DiTConfig
 from .precond import build_model
 
 WEIGHTS_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "weights")
-DEFAULT_WEIGHTS = os.path.join(WEIGHTS_DIR, "prior_anny.safetensors")
-#: the shipped priors by name (each file has a model card beside it): ``people`` learned from
-#: anny's people (the default); ``people-animals`` from the same people and half as many maps of
-#: procedural four-legged animals (prior/quadrupeds.py), for animals (docs/BENCHMARKS.md,
-#: "Procedural quadrupeds")
-SHIPPED_PRIORS = {"people": DEFAULT_WEIGHTS,
-                  "people-animals": os.path.join(WEIGHTS_DIR, "prior_anny_quadrupeds.safetensors")}
+#: the shipped priors by name (each file has a model card beside it): ``people-animals`` (the
+#: default) from anny's people and a quarter as many maps of procedural four-legged animals
+#: (prior/quadrupeds.py); ``people`` from the same people alone. On all pairs of FAUST_r, SCAPE_a
+#: and TOSCA_r the first is the better of the two (docs/BENCHMARKS.md, "Procedural quadrupeds").
+SHIPPED_PRIORS = {"people-animals": os.path.join(WEIGHTS_DIR, "prior_anny_quadrupeds.safetensors"),
+                  "people": os.path.join(WEIGHTS_DIR, "prior_anny.safetensors")}
+DEFAULT_PRIOR = "people-animals"
+DEFAULT_WEIGHTS = SHIPPED_PRIORS[DEFAULT_PRIOR]
 
 
 def prior_file(name_or_path: str | None) -> str:
