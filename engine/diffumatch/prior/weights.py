@@ -53,7 +53,7 @@ def sha256_of(path: str) -> str:
 
 def load_prior(path: str | None = None, device: str = "cpu"):
     """The preconditioned denoiser ``D(x, sigma)`` from a safetensors file or a shipped prior's
-    name (:func:`prior_file`; default: the ``people`` prior).
+    name (:func:`prior_file`; default: :data:`DEFAULT_PRIOR`).
 
     A ``.npz`` of training maps (from ``prior-data``) gives the diagnostic
     :class:`~diffumatch.prior.gaussian.GaussianMapPrior` fitted to them instead.
