@@ -26,7 +26,8 @@ def match(source, target, *, mode: str = "fast", uv=True, color=False, vertex_gr
         mode: "fast", "learned" (the fast mode with the learned mask) or "full"; ``method``
             overrides it with an engine method name.
         iterations: optimisation steps of the full mode.
-        align: "auto" (estimate a rigid rotation of the source first) or "none".
+        align: "auto" (estimate a rigid rotation of the source first), "refine" (only refine the
+            objects' world orientation by small turns) or "none".
         prior: the learned prior of the "learned" and "full" modes: "people-animals" (default) or "people".
     Returns:
         What was created (e.g. ``["UV map 'DiffuMatch_UV'"]``).

@@ -34,8 +34,9 @@ def parse(argv):
     p.add_argument("--iterations", type=int, default=50, help="optimisation steps of --mode full")
     p.add_argument("--prior", default="people-animals", choices=["people-animals", "people"],
                    help="the learned prior of --mode learned / full")
-    p.add_argument("--align", default="auto", choices=["auto", "none"],
-                   help="rigid pre-alignment of the source (default auto)")
+    p.add_argument("--align", default="auto", choices=["auto", "refine", "none"],
+                   help="rigid pre-alignment of the source (default auto; refine: only small turns of the "
+                        "objects' world orientation)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="DEFAULT", choices=["DEFAULT", "cpu", "cuda", "mps"])
     p.add_argument("--engine-python", help="the engine's interpreter (default: preferences / auto-detect)")

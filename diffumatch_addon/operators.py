@@ -255,6 +255,9 @@ def _settings_props() -> dict:
         name="Align Orientation", default="AUTO",
         items=[("AUTO", "Auto", "Estimate a rigid rotation of the source first, for meshes that are not oriented "
                                 "alike (in Full mode by short trial runs: slower)"),
+               ("REFINE", "Refine", "Keep the objects' world orientation and only refine it by small turns: for "
+                                    "meshes that already face roughly the same way; it never turns the source "
+                                    "front to back"),
                ("NONE", "None", "Trust the objects' world orientation")])
     ann["prior"] = bpy.props.EnumProperty(name="Learned Prior", items=PRIORS, default="people-animals",
                                           description="The learned prior of the Learned Mask and Full modes")

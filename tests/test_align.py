@@ -687,6 +687,27 @@ def test_the_fast_mode_searches_the_kept_rotation(small_creature):
     assert _angle_deg(each.rotation, R) < 12.0
 
 
+def test_refine_turns_a_slightly_turned_copy_back_and_never_half_turns(small_creature):
+    # align="refine" starts from the orientation given: no candidates, no race and no turn check,
+    # only the polish refits and the search's small turns
+    from diffumatch.align import self_turns
+    from diffumatch.pipeline import MatchSettings, match
+
+    v, f = _elongated(small_creature)
+    R = Rotation.from_euler("xyz", [15, -20, 10], degrees=True).as_matrix()
+    src, tgt = prepare_shape(v, f, k=60), prepare_shape(v @ R.T, f, k=60)
+    s = MatchSettings(align="refine", k_final=50, align_race_k=40, align_search=8, align_search_samples=0)
+    out = match(src, tgt, "ini-zoomout-resolvent", s)
+    assert out.align_race == [] and out.align_turn == {} and len(out.align_polish) >= 1
+    assert "align_search" in out.timings and _angle_deg(out.rotation, R) < 8.0
+    # started from the source turned front to back, it refines that orientation and keeps it
+    H = self_turns(src)[0][0]
+    swapped = match(src, tgt, "ini-zoomout-resolvent", s, source_rotation=R @ H)
+    assert _angle_deg(swapped.rotation, R @ H) < 45.0 and _angle_deg(swapped.rotation, R) > 120.0
+    with pytest.raises(ValueError, match="refine"):
+        match(src, tgt, "ini-zoomout-resolvent", MatchSettings(align="sideways"))
+
+
 def test_the_alignment_can_run_on_coarse_copies(creature, monkeypatch):
     from diffumatch import pipeline
     from diffumatch.pipeline import MatchSettings, match

@@ -139,6 +139,14 @@ def test_bench_cli_end_to_end(tmp_path, small_creature):
     summary4 = json.load(open(tmp_path / "out4" / "summary.json"))
     assert summary4["method"] == "ini-zoomout-resolvent-rotated-gtaligned" and summary4["gt_align"]
     assert summary4["mean_error_x100"] < 5
+    # small turns of the target, refined from the ground-truth fit to the target as given
+    cmd6 = cmd[:-2] + ["--rotate-target", "0", "--rotate-max-deg", "20", "--gt-align", "--align", "refine",
+                       "--align-search", "6", "--limit", "1", "--out", str(tmp_path / "out6"), "--docs", ""]
+    subprocess.run(cmd6, check=True, timeout=300)
+    summary6 = json.load(open(tmp_path / "out6" / "summary.json"))
+    assert summary6["method"] == "ini-zoomout-resolvent-rotated20deg-gtaligned" and summary6["rotate_max_deg"] == 20
+    rec = json.loads(open(tmp_path / "out6" / "pairs.jsonl").readline())
+    assert 0.0 <= rec["align_error_deg"] <= 180.0 and "align_race" not in rec and len(rec["align_search"]) <= 6
     # the mirror-check probe records the method's, the mirrored and the checked map's errors
     cmd5 = cmd[:-2] + ["--mirror-probe", "--limit", "1", "--out", str(tmp_path / "out5")]
     subprocess.run(cmd5, check=True, timeout=300)
@@ -220,3 +228,15 @@ def test_a_registered_set_without_vts_files_gets_shared_landmarks(tmp_path, smal
     # a set whose shapes differ in vertex count has no shared landmarks
     save_off(tmp_path / "shapes" / "other.off", v[:-1], np.asarray(f)[np.all(np.asarray(f) < len(v) - 1, axis=1)])
     assert Dataset.from_folder(str(tmp_path)).registered_landmarks is None
+
+
+def test_bench_target_turns_are_uniform_rotations_or_bounded_turns():
+    from diffumatch.bench.run import random_rotation
+
+    angle = lambda R: np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))  # noqa: E731
+    full = [random_rotation(0, i) for i in range(40)]
+    small = [random_rotation(0, i, max_deg=30.0) for i in range(40)]
+    assert np.allclose(random_rotation(0, 3), full[3]) and np.allclose(random_rotation(0, 3, 30.0), small[3])
+    for R in small:
+        assert np.allclose(R @ R.T, np.eye(3), atol=1e-9) and np.isclose(np.linalg.det(R), 1.0)
+    assert max(angle(R) for R in small) <= 30.0 + 1e-6 and max(angle(R) for R in full) > 90.0

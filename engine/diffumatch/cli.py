@@ -125,7 +125,7 @@ def cmd_match(args) -> int:
     used = np.unique(p2p).size
     print(f"  source vertices hit: {used} ({100 * used / src.n_verts:.1f}%)")
     print(f"  time: prepare {t_prep:.2f}s, match {corr.timings['total']:.2f}s, total {total:.2f}s")
-    if args.align == "auto":
+    if args.align != "none":
         from scipy.spatial.transform import Rotation
 
         rv = Rotation.from_matrix(corr.rotation).as_rotvec(degrees=True)
@@ -144,8 +144,9 @@ def cmd_bench(args) -> int:
 
     ds_name = os.path.basename(os.path.abspath(args.data).rstrip("/"))
     # a variant of the method (rotated targets, another prior or an ablation) gets its own
-    # row label and summary file: METHOD[-rotated][-gtaligned][-mirrorprobe][@TAG], plus -limitN
+    # row label and summary file: METHOD[-rotated[Ddeg]][-gtaligned][-mirrorprobe][@TAG], plus -limitN
     label = (args.method + ("-rotated" if args.rotate_target is not None else "")
+             + (f"{args.rotate_max_deg:g}deg" if args.rotate_target is not None and args.rotate_max_deg else "")
              + ("-gtaligned" if args.gt_align else "") + ("-mirrorprobe" if args.mirror_probe else "")
              + (f"@{args.tag}" if args.tag else ""))
     suffix = (f"-limit{args.limit}" if args.limit else "") + (f"-shard{args.shard[0]}of{args.shard[1]}" if args.shard else "")
@@ -154,6 +155,7 @@ def cmd_bench(args) -> int:
                             settings=_settings(args), cache_dir=args.cache, resume=args.resume,
                             show_progress=not args.quiet, rotate_target=args.rotate_target,
                             snapshot_eval=args.snapshot_eval, gt_align=args.gt_align,
+                            rotate_max_deg=args.rotate_max_deg,
                             mirror_probe=args.mirror_probe, shard=args.shard)
     summary["method"] = label
     summary["command"] = "diffumatch " + " ".join(shlex.quote(a) for a in sys.argv[1:])
@@ -267,7 +269,7 @@ def cmd_demo_meshes(args) -> int:
 def build_parser() -> argparse.ArgumentParser:
     from .align import POLISH_CRITERIA, RACE_CRITERIA
     from .distill import ESTIMATORS
-    from .pipeline import MASK_KINDS, METHODS, MODE_ALIASES, MatchSettings
+    from .pipeline import ALIGN_MODES, MASK_KINDS, METHODS, MODE_ALIASES, MatchSettings
     from .prior.denoiser import DiTConfig
     from .prior.precond import PRECONDS
     from .prior.train import TrainConfig
@@ -289,8 +291,10 @@ def build_parser() -> argparse.ArgumentParser:
                         help="how the distilled M^2 becomes mask weights (fast/full modes)")
         sp.add_argument("--zs", action="append", default=[], metavar="KEY=VALUE",
                         help="full-mode (zero-shot) setting, e.g. iterations=100, losses=proper, net.width=64")
-        sp.add_argument("--align", default=align_default, choices=["auto", "none"],
-                        help=f"rigid pre-alignment of the source (default {align_default})")
+        sp.add_argument("--align", default=align_default, choices=list(ALIGN_MODES),
+                        help=f"rigid pre-alignment of the source (default {align_default}): auto finds it from "
+                             "scratch; refine only refines the orientation the meshes have (no 180-degree turns), "
+                             "for meshes that already face roughly the same way")
         sp.add_argument("--align-race-ratio", type=float, default=None, metavar="R",
                         help="full mode with --align auto: also run to the end the candidate rotation whose "
                              "probe map is within R of the best one's distortion (default %g; 0 turns it off)"
@@ -392,10 +396,15 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--resume", action="store_true", help="skip pairs already in OUT/pairs.jsonl")
     b.add_argument("--rotate-target", type=int, default=None, metavar="SEED",
                    help="rotate each target by a random rotation (uniform on SO(3)) before matching")
+    b.add_argument("--rotate-max-deg", type=float, default=None, metavar="D",
+                   help="with --rotate-target: turns of at most D degrees instead (random axis, angle uniform "
+                        "in [0, D]): meshes that face roughly the same way, for --align refine")
     b.add_argument("--snapshot-eval", action="store_true",
                    help="diffumatch: also score the raw/masked maps at ZeroShotSettings.snapshots and k=128")
     b.add_argument("--gt-align", action="store_true",
-                   help="diagnostic: rotate each source by the ground-truth rigid fit first (label -gtaligned)")
+                   help="diagnostic: rotate each source by the ground-truth rigid fit first (label -gtaligned); "
+                        "--align refine starts from it instead, and with --rotate-target from the fit to the "
+                        "target before it is rotated")
     b.add_argument("--mirror-probe", action="store_true",
                    help="test the mirror check: compose each map with the source's symmetry, then check it "
                         "(label -mirrorprobe)")

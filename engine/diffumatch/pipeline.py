@@ -54,7 +54,9 @@ class MatchSettings:
     mask_estimator: str = "reference-sqrt"  # how M^2 becomes weights (distill.py; measured in BENCHMARKS.md)
     prior_path: str | None = None  # safetensors of the denoiser (None: the shipped weights)
     zero_shot: "ZeroShotSettings" = field(default_factory=lambda: _zero_shot_defaults())
-    align: str = "none"            # "auto": estimate a rigid source rotation first (align.py)
+    align: str = "none"            # "auto": estimate a rigid source rotation first (align.py); "refine": keep the
+    # source's orientation as given (or the caller's source_rotation) and only refine it: the polish refits and
+    # the search's small turns, no principal-axis candidates and no 180-degree turn checks (ALIGN_MODES)
     align_probe_steps: int = 10    # full mode: choose the rotation by short runs of this many steps (0: cheap score)
     align_race_ratio: float = 2.0  # full mode: also run to the end the candidate whose probe came this close (0: off);
     # 2 rather than 1.5: rotated FAUST_r, first 40, 2.57 against 3.81 (docs/BENCHMARKS.md, alignment)
@@ -339,6 +341,12 @@ POLISH_FULL_SLOTS = 0.25  # the full mode's polish rounds' share of the progress
 
 METHODS = ("spatial-nearest", "ini-zoomout-laplacian", "ini-zoomout-resolvent", "ini-zoomout-diffmask",
            "diffumatch")
+#: ``MatchSettings.align``: "auto" finds the source's rotation from scratch (candidates from the principal
+#: axes, a race, turn checks, then the refinement); "refine" only refines the orientation the source has
+#: (fast modes: the ``align_polish`` refits and the ``align_search`` turns; full mode: ``align_polish_full``),
+#: so it cannot turn a figure front to back, for meshes that already face roughly the same way; "none"
+#: matches them as given.
+ALIGN_MODES = ("auto", "refine", "none")
 MODE_ALIASES = {"laplacian": "ini-zoomout-laplacian", "resolvent": "ini-zoomout-resolvent",
                 "fast": "ini-zoomout-diffmask", "full": "diffumatch"}
 NEEDS_PRIOR = ("ini-zoomout-diffmask", "diffumatch")
@@ -741,7 +749,8 @@ def match(source: PreparedShape, target: PreparedShape, method: str = "ini-zoomo
         prior: the loaded denoiser for methods that need one (default: load
             ``settings.prior_path`` or the shipped weights; pass it to reuse across pairs).
         source_rotation: (3, 3) a known rotation of the source's XYZ features onto the
-            target's frame (e.g. the benchmark's ground-truth fit); replaces ``settings.align``.
+            target's frame (e.g. the benchmark's ground-truth fit); replaces ``settings.align``
+            "auto" and "none", and is where "refine" starts (default: the identity).
     Returns:
         :class:`Correspondence` with ``p2p`` target -> source on clean vertices.
     """
@@ -752,17 +761,25 @@ def match(source: PreparedShape, target: PreparedShape, method: str = "ini-zoomo
         p2p = spatial_nearest(source, target)
         out = Correspondence(p2p, np.zeros((0, 0), np.float32), np.zeros((0, 0), np.float32), method)
     elif method in METHODS:
-        race_needs_prior = settings.align == "auto" and settings.align_race_mask == "diffmask"
+        race_needs_prior = settings.align in ("auto", "refine") and settings.align_race_mask == "diffmask"
         if (method in NEEDS_PRIOR or race_needs_prior) and prior is None:
             from .prior.weights import load_prior
 
             prior = load_prior(settings.prior_path, settings.device)
-        if settings.align not in ("auto", "none"):
-            raise ValueError(f"align must be 'auto' or 'none', not '{settings.align}'")
+        if settings.align not in ALIGN_MODES:
+            raise ValueError(f"align must be one of {', '.join(ALIGN_MODES)}, not '{settings.align}'")
         if settings.align_race_mask and settings.align_race_mask not in MASK_KINDS:
             raise ValueError(f"race mask must be one of {', '.join(MASK_KINDS)}, not '{settings.align_race_mask}'")
         rotation, t_align, alignment, proxy_record = source_rotation, 0.0, None, {}
-        if (rotation is None and settings.align == "auto" and settings.align_proxy > 0 and method != "diffumatch"
+        if settings.align == "refine":
+            # the orientation given is the start: no candidates, no race, and no turn check, which
+            # could turn the source 180 degrees; the polish and the search refine it
+            from .align import Alignment
+
+            rotation = np.eye(3) if rotation is None else np.asarray(rotation, dtype=np.float64)
+            alignment = Alignment(rotation, float("nan"), [], 0)
+            settings = replace(settings, align_turn_margin=0.0)
+        elif (rotation is None and settings.align == "auto" and settings.align_proxy > 0 and method != "diffumatch"
                 and max(source.n_verts, target.n_verts) > settings.align_proxy):
             t1 = time.perf_counter()
             rotation, proxy_record = _align_on_proxies(source, target, method, settings, prior, progress,

@@ -14,7 +14,8 @@ Job file (JSON; paths relative to the job file's folder)::
      "mode": "fast",                      # a SERVICE_MODES key or any pipeline method name
      "seed": 0, "device": "cpu", "cache_dir": "",
      "iterations": 50,                    # full mode: zero-shot optimisation steps (optional)
-     "align": "auto" | "none",            # rigid pre-alignment of the source (optional, default none)
+     "align": "auto" | "refine" | "none", # rigid pre-alignment of the source (optional, default none;
+                                          # pipeline.ALIGN_MODES)
      "mirror_check": true,                # replace a mirrored map (optional, default true)
      "prior": "people-animals",           # a shipped prior's name (optional, default
                                           # prior.weights.DEFAULT_PRIOR; SHIPPED_PRIORS)
@@ -248,7 +249,7 @@ def run_job(job: dict, progress: Progress) -> dict:
 
     from .mesh import MeshError
     from .outputs.proxy import DEFAULT_BUDGET, match_large
-    from .pipeline import Cancelled, MatchSettings
+    from .pipeline import ALIGN_MODES, Cancelled, MatchSettings
     from .prior.weights import DEFAULT_PRIOR, SHIPPED_PRIORS
     from .spectral import atomic_save_npz
 
@@ -267,8 +268,8 @@ def run_job(job: dict, progress: Progress) -> dict:
         raise ServiceError(f"prior must be one of {', '.join(SHIPPED_PRIORS)}, not '{settings.prior_path}'", "bad_input")
     if settings.zoomout_samples < 0:
         raise ServiceError("zoomout_samples must be 0 (exact) or a sample count", "bad_input")
-    if settings.align not in ("auto", "none"):
-        raise ServiceError(f"align must be 'auto' or 'none', not '{settings.align}'", "bad_input")
+    if settings.align not in ALIGN_MODES:
+        raise ServiceError(f"align must be one of {', '.join(ALIGN_MODES)}, not '{settings.align}'", "bad_input")
 
     def match_progress(stage, frac):
         if stage != "done":

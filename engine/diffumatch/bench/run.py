@@ -19,11 +19,17 @@ from .report import git_revision, machine_description, peak_rss_mb, plot_pck, to
 PCK_THRESHOLDS = np.linspace(0.0, 0.25, 101)
 
 
-def random_rotation(seed: int, index: int) -> np.ndarray:
-    """(3, 3) uniform random rotation on SO(3) for pair ``index`` of a run seeded ``seed``."""
+def random_rotation(seed: int, index: int, max_deg: float | None = None) -> np.ndarray:
+    """(3, 3) uniform random rotation on SO(3) for pair ``index`` of a run seeded ``seed``; with
+    ``max_deg``, a turn about a uniformly random axis by an angle uniform in [0, max_deg] degrees."""
     from scipy.spatial.transform import Rotation
 
-    return Rotation.random(random_state=np.random.default_rng([seed, index])).as_matrix()
+    rng = np.random.default_rng([seed, index])
+    if max_deg is None:
+        return Rotation.random(random_state=rng).as_matrix()
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    return Rotation.from_rotvec(axis * np.radians(rng.uniform(0.0, max_deg))).as_matrix()
 
 
 def rotated_copy(path: str, rotation: np.ndarray, cache_dir: str | None):
@@ -109,12 +115,14 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
                   limit: int | None = None, settings: MatchSettings | None = None,
                   cache_dir: str | None = None, resume: bool = False, show_progress: bool = True,
                   rotate_target: int | None = None, snapshot_eval: bool = False,
-                  gt_align: bool = False, mirror_probe: bool = False, shard: tuple[int, int] | None = None) -> dict:
+                  gt_align: bool = False, mirror_probe: bool = False, shard: tuple[int, int] | None = None,
+                  rotate_max_deg: float | None = None) -> dict:
     """Match every pair, write ``out_dir/pairs.jsonl``, ``summary.json`` and ``pck.png``.
 
     ``rotate_target``: a seed; each pair's target is rotated by a uniform random rotation
     (seeded by the seed and the pair's index) before matching. Geodesic errors do not
-    depend on it (intrinsic), so the protocol is unchanged.
+    depend on it (intrinsic), so the protocol is unchanged. ``rotate_max_deg``: turns of at most
+    that many degrees instead (:func:`random_rotation`), for meshes that face roughly alike.
 
     ``snapshot_eval`` (full mode): each pair's record also gets ``snapshots``, the error of
     the raw and the masked map after each recorded step count, refined like the final map,
@@ -122,7 +130,10 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
 
     ``gt_align`` (a diagnostic, never a method): the source is rotated by the ground-truth
     rigid fit (:func:`ground_truth_rotation`) before matching, as the reference code does for
-    non-isometric pairs; it measures what orientation alone costs a method.
+    non-isometric pairs; it measures what orientation alone costs a method. With
+    ``settings.align`` = "refine" it is where the refinement starts
+    (:func:`~diffumatch.pipeline.match`), and with ``rotate_target`` too it is the fit to the
+    target before the target is rotated, so the target's turn is left for the refinement to find.
 
     ``mirror_probe`` (a test of the mirror check on real shapes): each pair's map is
     composed with the source's reflective symmetry, which makes it a mirrored map, and then
@@ -181,10 +192,14 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
                 records.append(rec)
                 continue
             S, T = shape(src), shape(tgt)
-            if rotate_target is not None:
-                T = rotated_copy(ds.shapes[tgt], random_rotation(rotate_target, index), cache_dir)
             vts_s, vts_t = ds.vts(src), ds.vts(tgt)
-            R_gt = ground_truth_rotation(S, T, vts_s, vts_t) if gt_align else None
+            # refine starts from the fit to the target as given and is left the target's turn to find
+            refine_start = gt_align and settings.align == "refine"
+            R_gt = ground_truth_rotation(S, T, vts_s, vts_t) if refine_start else None
+            if rotate_target is not None:
+                T = rotated_copy(ds.shapes[tgt], random_rotation(rotate_target, index, rotate_max_deg), cache_dir)
+            if gt_align and not refine_start:
+                R_gt = ground_truth_rotation(S, T, vts_s, vts_t)
             t0 = time.perf_counter()
             corr = match(S, T, method, settings, prior=prior, source_rotation=R_gt)
             seconds = time.perf_counter() - t0
@@ -208,7 +223,8 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
                    **(_snapshot_errors(corr, S, T, settings, vts_s, vts_t, geo, error) if snapshot_eval else {}),
                    "orientation": corr.orientation, "mirror_fixed": corr.mirror_fixed,
                    **({"align_error_deg": round(alignment_error_deg(corr.rotation, S, T, vts_s, vts_t), 2)}
-                      if settings.align == "auto" and not gt_align else {}),
+                      if (settings.align == "auto" and not gt_align)
+                      or (settings.align == "refine" and rotate_target is not None) else {}),
                    **({"align_race": [{"distortion": round(r["distortion"], 4),
                                        "orientation": round(r["orientation"], 4),
                                        "coverage": round(r["coverage"], 4),
@@ -255,7 +271,8 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
         "median_prepare_seconds": float(statistics.median(prep_seconds.values())) if prep_seconds else 0.0,
         "peak_rss_mb": peak_rss_mb(), "machine": machine_description(), "date": today(),
         "git_rev": git_rev,
-        "settings": dataclasses.asdict(settings), "rotate_target": rotate_target, "gt_align": gt_align, "pck_thresholds": PCK_THRESHOLDS.round(5).tolist(),
+        "settings": dataclasses.asdict(settings), "rotate_target": rotate_target,
+        "rotate_max_deg": rotate_max_deg, "gt_align": gt_align, "pck_thresholds": PCK_THRESHOLDS.round(5).tolist(),
         "pck": pck.round(4).tolist(),
     }
     # how often the mirror check changed the answer (align.unmirror)
