@@ -231,9 +231,10 @@ def test_a_registered_set_without_vts_files_gets_shared_landmarks(tmp_path, smal
 
 
 def test_bench_target_turns_are_uniform_rotations_or_bounded_turns():
+    from diffumatch.align import rotation_angle_deg
     from diffumatch.bench.run import random_rotation
 
-    angle = lambda R: np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))  # noqa: E731
+    angle = lambda R: rotation_angle_deg(np.eye(3), R)  # noqa: E731
     full = [random_rotation(0, i) for i in range(40)]
     small = [random_rotation(0, i, max_deg=30.0) for i in range(40)]
     assert np.allclose(random_rotation(0, 3), full[3]) and np.allclose(random_rotation(0, 3, 30.0), small[3])

@@ -193,13 +193,11 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
                 continue
             S, T = shape(src), shape(tgt)
             vts_s, vts_t = ds.vts(src), ds.vts(tgt)
-            # refine starts from the fit to the target as given and is left the target's turn to find
-            refine_start = gt_align and settings.align == "refine"
-            R_gt = ground_truth_rotation(S, T, vts_s, vts_t) if refine_start else None
             if rotate_target is not None:
                 T = rotated_copy(ds.shapes[tgt], random_rotation(rotate_target, index, rotate_max_deg), cache_dir)
-            if gt_align and not refine_start:
-                R_gt = ground_truth_rotation(S, T, vts_s, vts_t)
+            # refine starts from the fit to the target as given and is left the target's turn to find
+            fit_to = shape(tgt) if settings.align == "refine" else T
+            R_gt = ground_truth_rotation(S, fit_to, vts_s, vts_t) if gt_align else None
             t0 = time.perf_counter()
             corr = match(S, T, method, settings, prior=prior, source_rotation=R_gt)
             seconds = time.perf_counter() - t0
