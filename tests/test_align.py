@@ -402,6 +402,59 @@ def test_signatures_tell_an_isometry_from_a_swap_and_a_scramble(small_creature):
     assert map_signature_discrepancy(src, src, swapped) == pytest.approx(values[2], rel=1e-5)  # the pose does not count
 
 
+def _two_handed_figure():
+    """(verts, faces) of a star-shaped figure (10,242 vertices) with an arm along +x and -x, each
+    hand with a thumb to the front (+y) and a finger up (+z): mirror-symmetric in x, so its right
+    hand is the mirror image of its left; a head with a nose in front and a leg below."""
+    from diffumatch.demo import icosphere
+
+    d, f = icosphere(5)
+    bumps = [((1, 0, 0), 0.05, 1.2), ((-1, 0, 0), 0.05, 1.2),        # arms
+             ((1, 0.25, 0), 0.006, 0.9), ((-1, 0.25, 0), 0.006, 0.9),  # thumbs
+             ((1, 0, 0.2), 0.004, 1.3), ((-1, 0, 0.2), 0.004, 1.3),    # fingers
+             ((0, 0, 1), 0.08, 0.6), ((0, 0.5, 1), 0.02, 0.4), ((0, 0, -1), 0.1, 0.9)]  # head, nose, leg
+    r = np.ones(len(d))
+    for c, w, h in bumps:
+        c = np.asarray(c, float) / np.linalg.norm(c)
+        r += h * np.exp(-((d - c) ** 2).sum(1) / w)
+    return d * r[:, None], f
+
+
+def test_extremity_misfit_tells_a_rough_right_map_from_a_clean_front_back_swap():
+    # the swap (a 180-degree turn about the height axis z) lays each hand on the other: a
+    # near-isometry that covers the source and moves patches more rigidly than a rough right
+    # map (each vertex to a neighbour), but a turned left hand is no right hand
+    from scipy.spatial import cKDTree
+    from diffumatch.align import map_coverage, map_extremity_misfit, overrule_pick
+
+    v, f = _two_handed_figure()
+    R = Rotation.from_euler("xyz", [50, -120, 25], degrees=True).as_matrix()
+    src, tgt = prepare_shape(v, f, k=60), prepare_shape(v @ R.T, f, k=60)
+    tree = cKDTree(src.verts)
+    swapped = tree.query(src.verts @ Rotation.from_rotvec([0, 0, np.pi]).as_matrix().T)[1]
+    near = tree.query(src.verts, 4)[1]
+    rough = near[np.arange(len(v)), np.random.default_rng(1).integers(1, 4, len(v))]
+    mirrored = tree.query(src.verts * np.array([-1.0, 1.0, 1.0]))[1]
+    ident = np.arange(len(v))
+    values = {name: map_extremity_misfit(src, tgt, m)
+              for name, m in (("ident", ident), ("rough", rough), ("swapped", swapped), ("mirrored", mirrored))}
+    # measured: 0.013 (4 of 300 centres on the finger tips have under 8 vertices within reach), 0.077, 0.105, 0.219
+    assert values["ident"] < 0.02 < values["rough"] < values["swapped"] - 0.015 < values["mirrored"]
+    assert map_coverage(src, swapped) > map_coverage(src, rough) + 0.1  # the judge the race picks by
+    assert map_rigidity(src, tgt, swapped) < map_rigidity(src, tgt, rough)
+    assert map_extremity_misfit(src, tgt, swapped) == values["swapped"]  # seeded: the same centres each time
+    # as the race's second judge: the swap, picked by coverage, gives way to the rough right map
+    race = [{"extremity": values["swapped"], "apart": 0.0}, {"extremity": values["rough"], "apart": 0.3}]
+    assert overrule_pick(race, 0, by="extremity", margin=0.01, apart=0.15) == 1
+    assert overrule_pick(race, 0, by="extremity", margin=0.05, apart=0.15) == 0  # not by more than the margin
+    assert overrule_pick(race, 0, by="extremity", margin=0.01, apart=0.15, below=0.05) == 0  # fits too badly itself
+    assert overrule_pick(race, 0, by="extremity", margin=0.01, apart=0.15, below=0.1) == 1
+    race[1]["apart"] = 0.1
+    assert overrule_pick(race, 0, by="extremity", margin=0.01, apart=0.15) == 0  # too near the pick
+    with pytest.raises(ValueError, match="lower-is-better"):
+        overrule_pick(race, 0, by="coverage", margin=0.01, apart=0.15)
+
+
 def test_mixing_tells_an_isometry_from_a_swap_and_a_scramble(small_creature):
     from diffumatch.align import map_frequency_mixing
 
@@ -440,7 +493,7 @@ def test_maps_apart_tells_a_swap_from_a_neighbouring_map(small_creature):
 
 
 def test_only_a_clearly_less_mixing_swap_overrules_the_race(small_creature):
-    from diffumatch.align import maps_apart, mixing_overrule
+    from diffumatch.align import maps_apart, overrule_pick
 
     v, f = _elongated(small_creature)
     src = prepare_shape(v, f, k=20)
@@ -450,7 +503,7 @@ def test_only_a_clearly_less_mixing_swap_overrules_the_race(small_creature):
         return [{"mixing": m, "apart": maps_apart(src, src, maps["pick"], maps[name])} for name, m in mixing.items()]
 
     def kept(runs, margin=0.01, apart=0.15):
-        return mixing_overrule(runs, 0, margin=margin, apart=apart)
+        return overrule_pick(runs, 0, by="mixing", margin=margin, apart=apart)
 
     assert kept(race(pick=0.80, near=0.70, swap=0.85)) == 0  # the less mixing map is the pick's neighbour
     assert kept(race(pick=0.80, near=0.70, swap=0.75)) == 2  # the swap mixes clearly less
@@ -474,7 +527,7 @@ def test_the_fast_race_can_judge_by_signatures(small_creature):
 
 
 def test_the_fast_race_can_judge_by_mixing(small_creature):
-    from diffumatch.align import map_frequency_mixing, maps_apart, mixing_overrule
+    from diffumatch.align import map_frequency_mixing, maps_apart, overrule_pick
     from diffumatch.pipeline import MatchSettings, match
 
     src, tgt, R = _rotated_elongated_pair(small_creature)
@@ -503,7 +556,7 @@ def test_the_fast_race_can_judge_by_mixing(small_creature):
         assert [r["apart"] for r in both.align_race] == pytest.approx(
             [maps_apart(src, tgt, both.align_race[by_cov]["p2p"], r["p2p"]) for r in both.align_race])
         # the pipeline applies the rule that test_only_a_clearly_less_mixing_swap_overrules_the_race checks
-        assert both.align_race_winner == mixing_overrule(both.align_race, by_cov, margin=margin, apart=apart)
+        assert both.align_race_winner == overrule_pick(both.align_race, by_cov, by="mixing", margin=margin, apart=apart)
         if apart > 1e8 or margin > 1.0:  # no candidate can overrule: coverage's map
             assert both.align_race_winner == cov.align_race_winner and np.array_equal(both.p2p, cov.p2p)
 
@@ -541,6 +594,42 @@ def test_the_turned_partner_of_a_swapped_map_is_the_right_map(small_creature):
         assert partner["fmap"].shape == (40, 40) and partner["fmap_init"].shape == (30, 30)
     # the right map's partner is a swap, which covers less of the source
     assert turned_partner(src, tgt, right, settings, 40)["coverage"] < 0.9
+
+
+def test_the_fast_race_pick_gives_way_to_a_map_whose_extremities_fit_clearly_better(small_creature, monkeypatch):
+    import diffumatch.align as align
+    from diffumatch.align import map_extremity_misfit, maps_apart, overrule_pick
+    from diffumatch.pipeline import MatchSettings, match
+
+    src, tgt, _ = _rotated_elongated_pair(small_creature)
+    base = dict(align="auto", k_final=50, align_race_k=40, align_race_mixing_margin=0.0, align_turn_margin=0.0,
+                align_search=0)
+    cov = match(src, tgt, "ini-zoomout-resolvent", MatchSettings(**base, align_race_extremity_margin=0.0))
+    assert len(cov.align_race) >= 2 and all("apart" not in r for r in cov.align_race)
+    values = [r["extremity"] for r in cov.align_race]  # recorded for every raced map, judged or not
+    assert values[1] == pytest.approx(map_extremity_misfit(src, tgt, cov.align_race[1]["p2p"]))
+    by_cov = int(np.argmax([r["coverage"] for r in cov.align_race]))
+    assert cov.align_race_winner == by_cov
+    for margin, apart in ((1e-6, 0.0), (1e-6, 1e9), (10.0, 0.0)):
+        out = match(src, tgt, "ini-zoomout-resolvent", MatchSettings(
+            **base, align_race_extremity_margin=margin, align_race_mixing_apart=apart))
+        assert [r["extremity"] for r in out.align_race] == pytest.approx(values)
+        assert [r["apart"] for r in out.align_race] == pytest.approx(
+            [maps_apart(src, tgt, out.align_race[by_cov]["p2p"], r["p2p"]) for r in out.align_race])
+        assert out.align_race_winner == overrule_pick(out.align_race, by_cov, by="extremity", margin=margin,
+                                                      apart=apart, below=MatchSettings.align_race_extremity_fit)
+        if margin == 1e-6 and apart == 0.0:  # any map whose extremities fit better takes the pick's place
+            assert out.align_race_winner == int(np.argmin(values))
+        else:  # none may: coverage's map
+            assert out.align_race_winner == by_cov and np.array_equal(out.p2p, cov.p2p)
+    # here the right map's extremities fit best too (measured: 0.063 against 0.32); a judge that
+    # prefers the least covering map shows that the overrule's pick is the map the match returns
+    monkeypatch.setattr(align, "map_extremity_misfit", lambda s, t, p2p: align.map_coverage(s, p2p))
+    out = match(src, tgt, "ini-zoomout-resolvent", MatchSettings(**base, align_race_extremity_margin=0.01,
+                                                                 align_race_mixing_apart=0.0, align_race_extremity_fit=2.0))
+    least = int(np.argmin([r["coverage"] for r in out.align_race]))
+    assert least != by_cov and out.align_race_winner == least
+    assert not np.array_equal(out.p2p, cov.p2p) and _angle_deg(out.rotation, cov.rotation) > 20.0
 
 
 def test_the_turn_check_keeps_a_right_map_and_takes_a_clearly_less_mixing_partner(small_creature):

@@ -210,9 +210,9 @@ def probe_rotation(source: PreparedShape, target: PreparedShape, prior, settings
     return Alignment(refined(best), scores[best], scores, len(cands), [refined(i) for i in close], distortion)
 
 
-RACE_CRITERIA = ("orientation", "distortion", "coverage", "rigidity", "mixing", "signatures")
+RACE_CRITERIA = ("orientation", "distortion", "coverage", "rigidity", "mixing", "signatures", "extremity")
 POLISH_CRITERIA = ("coverage", "rigidity")  # what the polish can keep its refits by (polish_rotation)
-LOWER_IS_BETTER = ("distortion", "rigidity", "mixing", "signatures")  # the criteria that judge a smaller value better
+LOWER_IS_BETTER = ("distortion", "rigidity", "mixing", "signatures", "extremity")  # the criteria that judge a smaller value better
 
 
 def map_coverage(source: PreparedShape, p2p: np.ndarray) -> float:
@@ -322,6 +322,70 @@ def map_frequency_mixing(source: PreparedShape, target: PreparedShape, p2p: np.n
     return float(energy[outside].sum() / energy.sum().clamp_min(1e-30))
 
 
+def _extremity_patches(target: PreparedShape, radius: float, share: float, n_centres: int, k_embed: int,
+                       seed: int) -> tuple[np.ndarray, list]:
+    """The target side of :func:`map_extremity_misfit`: (c,) centre vertices drawn (``seed``)
+    from the ``share`` of target vertices farthest out in the biharmonic embedding's first
+    ``k_embed`` coordinates, and per centre its patch, the target vertices within ``radius``.
+    Memoised in ``target.memo``."""
+    key = ("extremity patches", radius, share, n_centres, k_embed, seed)
+    if key not in target.memo:
+        from scipy.spatial import cKDTree
+
+        embed = biharmonic_embedding(target)[:, :k_embed]
+        reach = (embed * embed).sum(1)  # (n_T,) far from the body's middle: hands, feet, head, tail, ears
+        n_far = max(1, int(round(share * target.n_verts)))
+        far = np.argsort(-reach, kind="stable")[:n_far]
+        rng = np.random.default_rng(seed)
+        centres = np.sort(rng.choice(far, size=min(n_centres, n_far), replace=False))
+        patches = cKDTree(target.verts).query_ball_point(target.verts[centres], radius)
+        target.memo[key] = (centres, [np.asarray(p, dtype=np.int64) for p in patches])
+    return target.memo[key]
+
+
+def map_extremity_misfit(source: PreparedShape, target: PreparedShape, p2p: np.ndarray, *, radius: float = 0.1,
+                         share: float = 0.05, n_centres: int = 300, k_embed: int = 30, seed: int = 0,
+                         min_points: int = 8) -> float:
+    """How badly the target -> source map ``p2p`` (n_T,) lands the target's extremities on
+    source parts of the same rigid shape.
+
+    Centres are drawn from the target's extremities (:func:`_extremity_patches`: the vertices
+    farthest out in biharmonic distance, a ``share`` of them). For each centre c, the target
+    patch P (vertices within ``radius``, in the normalised unit-area frame) and its images
+    ``p2p[P]`` fix a proper rigid motion (area-weighted Kabsch); the source patch Q, the source
+    vertices within ``radius`` of c's image, is moved by it, and the patch's value is the
+    symmetric mean nearest-neighbour distance between the moved Q and P, over ``2 * radius``
+    (1 where either patch has fewer than ``min_points`` vertices). The mean over the centres is
+    returned; lower is better.
+
+    A person's front/back swap is a 180-degree turn about the height axis: it lands the left
+    hand on the right one and the face on the back of the head. Coverage, mixing and
+    signatures can rank it above a rough right map (docs/BENCHMARKS.md, "Judging the race by
+    the shape of the extremities"), but a left hand is the mirror image of the right, and no
+    proper rigid motion lays one on the other. Patches away from the extremities do not tell:
+    there the swap is a clean map of a near-cylinder. Compare only maps between the same two
+    shapes.
+    """
+    from scipy.spatial import cKDTree
+
+    centres, patches = _extremity_patches(target, radius, share, n_centres, k_embed, seed)
+    if "vertex tree" not in source.memo:
+        source.memo["vertex tree"] = cKDTree(source.verts)
+    images = source.memo["vertex tree"].query_ball_point(source.verts[p2p[centres]], radius)
+    values = np.ones(len(centres))
+    for i, (P, Q) in enumerate(zip(patches, images)):
+        if len(P) < min_points or len(Q) < min_points:
+            continue
+        y, x, w = target.verts[P], source.verts[p2p[P]], target.mass[P]
+        R = procrustes_rotation(x, y, w)
+        wn = w / w.sum()
+        moved = (source.verts[Q] - (wn[:, None] * x).sum(0)) @ R.T + (wn[:, None] * y).sum(0)
+        to_target = cKDTree(y).query(moved)[0].mean()
+        to_source = cKDTree(moved).query(y)[0].mean()
+        values[i] = (to_target + to_source) / (2.0 * radius)
+    return float(values.mean()) if len(values) else 1.0
+
+
 def maps_apart(source: PreparedShape, target: PreparedShape, p2p_a: np.ndarray, p2p_b: np.ndarray) -> float:
     """How far apart two target -> source maps ``p2p_a``, ``p2p_b`` (n_T,) send the target:
     the target-area-weighted mean straight-line distance between their images on the source,
@@ -337,7 +401,8 @@ def maps_apart(source: PreparedShape, target: PreparedShape, p2p_a: np.ndarray, 
 def map_judge(by: str, source: PreparedShape, target: PreparedShape, p2p: np.ndarray,
               mixing_k: tuple | None = None) -> float:
     """One race criterion of a target -> source map that needs no :class:`Alignment`:
-    ``orientation``, ``coverage``, ``rigidity``, ``signatures`` (:func:`map_signature_discrepancy`), or
+    ``orientation``, ``coverage``, ``rigidity``, ``signatures`` (:func:`map_signature_discrepancy`),
+    ``extremity`` (:func:`map_extremity_misfit`), or
     ``mixing`` (with ``mixing_k`` = (k_start, k_end) or (k_start, k_end, ZoomOut step),
     :func:`map_frequency_mixing`'s arguments)."""
     if by == "orientation":
@@ -348,6 +413,8 @@ def map_judge(by: str, source: PreparedShape, target: PreparedShape, p2p: np.nda
         return map_rigidity(source, target, p2p)
     if by == "signatures":
         return map_signature_discrepancy(source, target, p2p)
+    if by == "extremity":
+        return map_extremity_misfit(source, target, p2p)
     if by == "mixing":
         if mixing_k is None:
             raise ValueError("judging by mixing needs mixing_k = (k_start, k_end)")
@@ -358,9 +425,9 @@ def map_judge(by: str, source: PreparedShape, target: PreparedShape, p2p: np.nda
 def map_judges(alignment: Alignment, source: PreparedShape, target: PreparedShape, p2p: np.ndarray,
                mixing_k: tuple | None = None) -> dict:
     """Every race criterion of one target -> source map: ``distortion`` (needs
-    ``alignment.distortion``), ``orientation``, ``coverage``, ``rigidity``, ``signatures``, and with
+    ``alignment.distortion``), ``orientation``, ``coverage``, ``rigidity``, ``signatures``, ``extremity``, and with
     ``mixing_k`` (as :func:`map_judge` takes it) ``mixing`` (:func:`map_frequency_mixing`, a ZoomOut)."""
-    names = ("orientation", "coverage", "rigidity", "signatures") + (("mixing",) if mixing_k is not None else ())
+    names = ("orientation", "coverage", "rigidity", "signatures", "extremity") + (("mixing",) if mixing_k is not None else ())
     return {"distortion": alignment.distortion(p2p), **{c: map_judge(c, source, target, p2p, mixing_k) for c in names}}
 
 
@@ -370,19 +437,30 @@ def best_judged(runs: list, by: str) -> int:
     return int(np.argmin(values) if by in LOWER_IS_BETTER else np.argmax(values))
 
 
-def mixing_overrule(race: list, winner: int, *, margin: float, apart: float) -> int:
-    """The race's pick ``winner`` after the mixing check: of the runs in ``race`` (dicts with
-    ``mixing`` and ``apart``, their map's :func:`maps_apart` from the pick's) at least
-    ``apart`` from the pick, the least mixing one replaces the pick if it mixes less by more
-    than ``margin``. A person's front/back swap of the right map covers as much of the source,
-    but its map refined to the final size mixes more; two maps of the right way round, a few
-    tens of degrees apart, differ in mixing by as much with no swap to tell (FAUST_r 081 -> 098,
-    learned mask: 0.7965 for a map 52.8 degrees off, 0.8174 for the right one, 0.096 apart)."""
-    far = [k for k, r in enumerate(race) if r["apart"] >= apart]
+def overrule_pick(race: list, winner: int, *, by: str, margin: float, apart: float,
+                  below: float | None = None) -> int:
+    """The race's pick ``winner`` after a second judge ``by`` (lower is better: ``mixing`` or
+    ``extremity``): of the runs in ``race`` (dicts with ``by`` and ``apart``, their map's
+    :func:`maps_apart` from the pick's) at least ``apart`` from the pick, the best judged one
+    replaces the pick if it is better by more than ``margin``. Only a map that far from the
+    pick is a candidate: two maps of the right way round, a few tens of degrees apart, differ
+    by as much with no swap to tell. With ``below``, only a run judged below that value is a
+    candidate: a judge that is right on the shapes it fits well (the extremity misfit on
+    people) may still rank two failed maps, or a cat's maps, at random.
+
+    ``mixing``: a person's front/back swap of the right map covers as much of the source, but
+    its map refined to the final size mixes more (two right maps: FAUST_r 081 -> 098, learned
+    mask, 0.7965 for a map 52.8 degrees off, 0.8174 for the right one, 0.096 apart).
+    ``extremity`` (:func:`map_extremity_misfit`): a swap lays each hand on the other and the
+    face on the back of the head, which no proper rigid motion of the patch mends."""
+    if by not in LOWER_IS_BETTER:
+        raise ValueError(f"a pick is overruled by a lower-is-better judge, not '{by}'")
+    far = [k for k, r in enumerate(race) if r["apart"] >= apart
+           and (below is None or r[by] < below)]
     if not far:
         return winner
-    least = far[best_judged([race[k] for k in far], "mixing")]
-    return least if race[least]["mixing"] < race[winner]["mixing"] - margin else winner
+    best = far[best_judged([race[k] for k in far], by)]
+    return best if race[best][by] < race[winner][by] - margin else winner
 
 
 def self_turns(shape: PreparedShape) -> list:

@@ -23,11 +23,11 @@ def _degrees_list(text: str) -> tuple:
 
 
 ALIGN_OPTIONS = ("align_race_ratio", "align_race_by", "align_fast_race_by", "align_race_mixing_margin",
-                 "align_race_mixing_step", "align_race_mixing_apart", "align_race_samples", "align_turn_margin",
-                 "align_turn_coverage_gap", "align_turn_each", "align_turn_samples", "align_search",
-                 "align_search_deg", "align_search_samples", "align_search_each", "align_fast_race",
-                 "align_race_draws", "align_race_mask", "align_polish", "align_polish_full",
-                 "align_polish_full_min_deg", "align_proxy")  # the --align-* options, as settings names
+                 "align_race_mixing_step", "align_race_mixing_apart", "align_race_extremity_margin",
+                 "align_race_extremity_fit", "align_race_samples", "align_turn_margin", "align_turn_coverage_gap",
+                 "align_turn_each", "align_turn_samples", "align_search", "align_search_deg", "align_search_samples",
+                 "align_search_each", "align_fast_race", "align_race_draws", "align_race_mask", "align_polish",
+                 "align_polish_full", "align_polish_full_min_deg", "align_proxy")  # the --align-* options, as settings names
 
 
 def _settings(args):
@@ -335,6 +335,14 @@ def build_parser() -> argparse.ArgumentParser:
                              "pick's may overrule it (the mean distance between their images over the root of the "
                              "source's area; default %g)"
                              % MatchSettings.align_race_mixing_apart)
+        sp.add_argument("--align-race-extremity-margin", type=float, default=None, metavar="M",
+                        help="fast modes with --align auto: after the mixing check, the race's pick gives way to a "
+                             "map at least --align-race-mixing-apart from it whose extremities land on source parts "
+                             "of their shape better by more than M (align.map_extremity_misfit; default %g; 0: off)"
+                             % MatchSettings.align_race_extremity_margin)
+        sp.add_argument("--align-race-extremity-fit", type=float, default=None, metavar="F",
+                        help="fast modes with an extremity margin: only a map whose extremity misfit is below F may "
+                             "overrule the pick (default %g)" % MatchSettings.align_race_extremity_fit)
         sp.add_argument("--align-turn-margin", type=float, default=None, metavar="M",
                         help="fast modes with --align auto: each raced map (or the kept one, with --align-turn-each "
                              "0) gives way to its best covering partner "

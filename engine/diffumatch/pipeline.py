@@ -78,6 +78,12 @@ class MatchSettings:
     # 20 every pick of 10 in the scratch study of "The turned partner of every raced map"
     align_race_mixing_apart: float = 0.15  # with the margin: only a map this far from the pick's may overrule it
     # (align.maps_apart): a swap is 0.19-0.59 away, FAUST_r 081 -> 098's tilted maps 0.096 (learned), 0.113 (resolvent)
+    align_race_extremity_margin: float = 0.02  # fast modes, > 0: after the mixing check, the pick gives way to a
+    # map at least align_race_mixing_apart from it whose extremity misfit (align.map_extremity_misfit) is lower by
+    # more than this; 0: off
+    align_race_extremity_fit: float = 0.08  # with that margin: only a map whose misfit is below this may overrule:
+    # right maps of people score 0.04-0.12, failed maps and every map of a TOSCA_r cat more (docs/BENCHMARKS.md,
+    # "Judging the race by the shape of the extremities")
     align_turn_margin: float = 0.01  # fast modes, > 0: a raced (or the kept) map gives way to its best covering
     # 180-degree turned partner if that, refined to k_final, mixes frequencies less by more than this (_turn_check);
     # 0: off; rotated, learned mask, kept map only: FAUST_r 3.06 against 4.53 (190), SCAPE_a 8.50 against 9.90 (40);
@@ -133,7 +139,7 @@ class Correspondence:
             (align.race_runners_up; full mode: whole runs, fast modes: maps refined to
             ``MatchSettings.align_race_k``, each after its own polish): per run, the first's
             first, a dict with its map ``p2p`` (n_T,), its ``distortion``, ``orientation``,
-            ``coverage``, ``rigidity``, ``signatures`` and, when judged, ``mixing`` (align.map_judges) and ``apart``
+            ``coverage``, ``rigidity``, ``signatures``, ``extremity`` and, when judged, ``mixing`` (align.map_judges) and ``apart``
             (align.maps_apart from the race's pick before the mixing check), ``turned`` (with the
             turn check of every raced map: whether its map, and the judges above, are its turned
             partner's; :func:`_turn_race`), ``polish_runs``, the runs
@@ -449,7 +455,7 @@ def _polish(out: Correspondence, run, source, target, rounds: int, min_deg: floa
 
 def _record_race(out: Correspondence, race: list, winner: int) -> None:
     out.align_race = [{"distortion": r["distortion"], "orientation": r["orientation"], "coverage": r["coverage"],
-                       "rigidity": r["rigidity"], "signatures": r["signatures"],
+                       "rigidity": r["rigidity"], "signatures": r["signatures"], "extremity": r["extremity"],
                        **({key: r[key] for key in ("mixing", "apart", "turned") if key in r}),
                        "polish_runs": max(len(r["result"].align_polish) - 1, 0),
                        **({"search_kept": r["result"].align_search_kept} if r["result"].align_search else {}),
@@ -566,7 +572,13 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
     the right map, but its refined map mixes more; between two maps of the right way round,
     a few tens of degrees apart, mixing tells nothing that coverage does not
     (docs/BENCHMARKS.md, "Judging the race by how much a refined map mixes frequencies",
-    "Only a swap may overrule the race"). With ``settings.align_turn_margin`` > 0, each raced
+    "Only a swap may overrule the race"). With ``settings.align_race_extremity_margin`` > 0, a map
+    at least as far from the pick then overrules it in the same way where its extremities land on
+    source parts of their own rigid shape better by more than that margin
+    (:func:`~diffumatch.align.map_extremity_misfit`) and its own misfit is below
+    ``settings.align_race_extremity_fit``: a swap lays a person's left hand
+    on the right and the toes on the heels (docs/BENCHMARKS.md, "Judging the race by the shape of
+    the extremities"). With ``settings.align_turn_margin`` > 0, each raced
     map first may give way to its turned partner (:func:`_turn_race`, before the race is
     judged and overruled; with ``settings.align_turn_each`` off, or no race, only the kept map,
     at the end: :func:`_turn_check`); where a partner is kept, the result is that partner's
@@ -576,7 +588,7 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
     target samples; a map the search keeps is refined on to ``k_final`` like the race's (under
     another race mask, the method's own map comes from the search's rotation).
     """
-    from .align import (POLISH_CRITERIA, best_judged, map_judge, map_judges, maps_apart, mixing_overrule,
+    from .align import (POLISH_CRITERIA, best_judged, map_judge, map_judges, maps_apart, overrule_pick,
                         race_runners_up)
 
     s = settings
@@ -658,10 +670,18 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
             winner = best_judged(race, by)
         if n_draws > 1:  # judged by the mean over each candidate's draws
             winner = best_judged([{by: float(np.mean([r[by]] + r["draws"]))} for r in race], by)
-        if margin > 0:  # a clearly less mixing swap of the pick's map overrules the race's criterion
+        picked = winner
+        if margin > 0 or s.align_race_extremity_margin > 0:
             for r in race:
-                r["apart"] = maps_apart(source, target, race[winner]["result"].p2p, r["result"].p2p)
-            winner = mixing_overrule(race, winner, margin=margin, apart=s.align_race_mixing_apart)
+                r["apart"] = maps_apart(source, target, race[picked]["result"].p2p, r["result"].p2p)
+        if margin > 0:  # a clearly less mixing swap of the pick's map overrules the race's criterion
+            winner = overrule_pick(race, winner, by="mixing", margin=margin, apart=s.align_race_mixing_apart)
+        if s.align_race_extremity_margin > 0:  # then one that lays the extremities on their like
+            apart = [r["apart"] if winner == picked else
+                     maps_apart(source, target, race[winner]["result"].p2p, r["result"].p2p) for r in race]
+            winner = overrule_pick([{**r, "apart": a} for r, a in zip(race, apart)], winner, by="extremity",
+                                   margin=s.align_race_extremity_margin, apart=s.align_race_mixing_apart,
+                                   below=s.align_race_extremity_fit)
         out = race[winner]["result"]
         # the race's own cost is the losers' runs and polish and the judging; the winner's are its map's
         out.timings = {**out.timings, "align_race": time.perf_counter() - t0 - sum(out.timings.values())}
