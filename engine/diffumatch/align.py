@@ -34,7 +34,11 @@ the source such that ``R @ x_source`` is expressed in the target's frame:
    principal axis (:func:`self_turns`), which makes a person's front/back swap the right map
    again. Coverage cannot tell the two apart, and a right candidate's own map can be rougher
    than the swap; the partner replaces the kept map if, refined to the final size, it mixes
-   frequencies clearly less (:func:`map_frequency_mixing`, ``MatchSettings.align_turn_margin``).
+   frequencies clearly less (:func:`map_frequency_mixing`, ``MatchSettings.align_turn_margin``);
+6. a raced map far from the kept one then replaces it where it lays the target's extremities
+   on source parts of their own rigid shape clearly better (:func:`map_extremity_misfit`,
+   :func:`overrule_pick`, ``MatchSettings.align_race_extremity_margin``): a front/back swap
+   lays a person's left hand on the right one, and no proper motion lays those on each other.
 
 The properness residual ``||C_raw - C_proper||^2 / ||C_raw||^2`` scored the candidates
 before; on articulated pairs it stays near 1 for every candidate and picked a wrong one
