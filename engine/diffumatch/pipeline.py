@@ -82,8 +82,8 @@ class MatchSettings:
     # map at least align_race_mixing_apart from it whose extremity misfit (align.map_extremity_misfit) is lower by
     # more than this; 0: off
     align_race_extremity_fit: float = 0.08  # with that margin: only a map whose misfit is below this may overrule:
-    # right maps of people score 0.04-0.12, failed maps and every map of a TOSCA_r cat more (docs/BENCHMARKS.md,
-    # "Judging the race by the shape of the extremities")
+    # right raced maps of people have a median of 0.06-0.07, failed ones 0.17-0.31, a TOSCA_r cat's maps 0.19 and
+    # more (docs/BENCHMARKS.md, "Judging the race by the shape of the extremities")
     align_turn_margin: float = 0.01  # fast modes, > 0: a raced (or the kept) map gives way to its best covering
     # 180-degree turned partner if that, refined to k_final, mixes frequencies less by more than this (_turn_check);
     # 0: off; rotated, learned mask, kept map only: FAUST_r 3.06 against 4.53 (190), SCAPE_a 8.50 against 9.90 (40);
