@@ -625,8 +625,8 @@ def test_the_fast_race_pick_gives_way_to_a_map_whose_extremities_fit_clearly_bet
     # here the right map's extremities fit best too (measured: 0.063 against 0.32); a judge that
     # prefers the least covering map shows that the overrule's pick is the map the match returns
     monkeypatch.setattr(align, "map_extremity_misfit", lambda s, t, p2p: align.map_coverage(s, p2p))
-    out = match(src, tgt, "ini-zoomout-resolvent", MatchSettings(**base, align_race_extremity_margin=0.01,
-                                                                 align_race_mixing_apart=0.0, align_race_extremity_fit=2.0))
+    out = match(src, tgt, "ini-zoomout-resolvent", MatchSettings(
+        **base, align_race_extremity_margin=0.01, align_race_mixing_apart=0.0, align_race_extremity_fit=2.0))
     least = int(np.argmin([r["coverage"] for r in out.align_race]))
     assert least != by_cov and out.align_race_winner == least
     assert not np.array_equal(out.p2p, cov.p2p) and _angle_deg(out.rotation, cov.rotation) > 20.0

@@ -216,7 +216,18 @@ def probe_rotation(source: PreparedShape, target: PreparedShape, prior, settings
 
 RACE_CRITERIA = ("orientation", "distortion", "coverage", "rigidity", "mixing", "signatures", "extremity")
 POLISH_CRITERIA = ("coverage", "rigidity")  # what the polish can keep its refits by (polish_rotation)
-LOWER_IS_BETTER = ("distortion", "rigidity", "mixing", "signatures", "extremity")  # the criteria that judge a smaller value better
+# the criteria that judge a smaller value better
+LOWER_IS_BETTER = ("distortion", "rigidity", "mixing", "signatures", "extremity")
+
+
+def _vertex_tree(shape: PreparedShape):
+    """The k-d tree of ``shape.verts``, built once (memoised in ``shape.memo``): the judges
+    query a benchmark shape's vertices again for every map and every pair it is in."""
+    if "vertex tree" not in shape.memo:
+        from scipy.spatial import cKDTree
+
+        shape.memo["vertex tree"] = cKDTree(shape.verts)
+    return shape.memo["vertex tree"]
 
 
 def map_coverage(source: PreparedShape, p2p: np.ndarray) -> float:
@@ -248,10 +259,8 @@ def map_rigidity(source: PreparedShape, target: PreparedShape, p2p: np.ndarray, 
     k = int(np.clip(round(target.n_verts * verts_per_patch), 4, 512))
     key = ("rigidity patches", n_samples, k)
     if key not in target.memo:
-        from scipy.spatial import cKDTree
-
         idx, _ = target.quadrature_samples(n_samples)
-        patches = cKDTree(target.verts).query(target.verts[idx], min(k, target.n_verts))[1]
+        patches = _vertex_tree(target).query(target.verts[idx], min(k, target.n_verts))[1]
         x = target.verts[patches]  # (s, k, 3)
         w = target.mass[patches] / target.mass[patches].sum(1, keepdims=True)
         xc = x - np.einsum("sk,ski->si", w, x)[:, None]
@@ -334,15 +343,13 @@ def _extremity_patches(target: PreparedShape, radius: float, share: float, n_cen
     Memoised in ``target.memo``."""
     key = ("extremity patches", radius, share, n_centres, k_embed, seed)
     if key not in target.memo:
-        from scipy.spatial import cKDTree
-
         embed = biharmonic_embedding(target)[:, :k_embed]
         reach = (embed * embed).sum(1)  # (n_T,) far from the body's middle: hands, feet, head, tail, ears
         n_far = max(1, int(round(share * target.n_verts)))
         far = np.argsort(-reach, kind="stable")[:n_far]
         rng = np.random.default_rng(seed)
         centres = np.sort(rng.choice(far, size=min(n_centres, n_far), replace=False))
-        patches = cKDTree(target.verts).query_ball_point(target.verts[centres], radius)
+        patches = _vertex_tree(target).query_ball_point(target.verts[centres], radius)
         target.memo[key] = (centres, [np.asarray(p, dtype=np.int64) for p in patches])
     return target.memo[key]
 
@@ -373,9 +380,7 @@ def map_extremity_misfit(source: PreparedShape, target: PreparedShape, p2p: np.n
     from scipy.spatial import cKDTree
 
     centres, patches = _extremity_patches(target, radius, share, n_centres, k_embed, seed)
-    if "vertex tree" not in source.memo:
-        source.memo["vertex tree"] = cKDTree(source.verts)
-    images = source.memo["vertex tree"].query_ball_point(source.verts[p2p[centres]], radius)
+    images = _vertex_tree(source).query_ball_point(source.verts[p2p[centres]], radius)
     values = np.ones(len(centres))
     for i, (P, Q) in enumerate(zip(patches, images)):
         if len(P) < min_points or len(Q) < min_points:
@@ -429,9 +434,11 @@ def map_judge(by: str, source: PreparedShape, target: PreparedShape, p2p: np.nda
 def map_judges(alignment: Alignment, source: PreparedShape, target: PreparedShape, p2p: np.ndarray,
                mixing_k: tuple | None = None) -> dict:
     """Every race criterion of one target -> source map: ``distortion`` (needs
-    ``alignment.distortion``), ``orientation``, ``coverage``, ``rigidity``, ``signatures``, ``extremity``, and with
-    ``mixing_k`` (as :func:`map_judge` takes it) ``mixing`` (:func:`map_frequency_mixing`, a ZoomOut)."""
-    names = ("orientation", "coverage", "rigidity", "signatures", "extremity") + (("mixing",) if mixing_k is not None else ())
+    ``alignment.distortion``), ``orientation``, ``coverage``, ``rigidity``, ``signatures``,
+    ``extremity``, and with ``mixing_k`` (as :func:`map_judge` takes it) ``mixing``
+    (:func:`map_frequency_mixing`, a ZoomOut)."""
+    names = ("orientation", "coverage", "rigidity", "signatures", "extremity")
+    names += ("mixing",) if mixing_k is not None else ()
     return {"distortion": alignment.distortion(p2p), **{c: map_judge(c, source, target, p2p, mixing_k) for c in names}}
 
 
@@ -474,11 +481,9 @@ def self_turns(shape: PreparedShape) -> list:
     front/back swap; on a quadruped standing, the turn about the vertical is its head/tail
     swap. Memoised in ``shape.memo`` (a benchmark source meets many targets)."""
     if "self turns" not in shape.memo:
-        from scipy.spatial import cKDTree
-
         axes = principal_axes(shape)
         centre = _area_centroid(shape)
-        tree, turns = cKDTree(shape.verts), []
+        tree, turns = _vertex_tree(shape), []
         for k in range(3):
             H = axes @ np.diag(np.where(np.arange(3) == k, 1.0, -1.0)) @ axes.T  # det +1
             turns.append((H, tree.query((shape.verts - centre) @ H.T + centre)[1]))

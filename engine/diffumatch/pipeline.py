@@ -139,7 +139,8 @@ class Correspondence:
             (align.race_runners_up; full mode: whole runs, fast modes: maps refined to
             ``MatchSettings.align_race_k``, each after its own polish): per run, the first's
             first, a dict with its map ``p2p`` (n_T,), its ``distortion``, ``orientation``,
-            ``coverage``, ``rigidity``, ``signatures``, ``extremity`` and, when judged, ``mixing`` (align.map_judges) and ``apart``
+            ``coverage``, ``rigidity``, ``signatures``, ``extremity`` and, when judged, ``mixing``
+            (align.map_judges) and ``apart``
             (align.maps_apart from the race's pick before the mixing check), ``turned`` (with the
             turn check of every raced map: whether its map, and the judges above, are its turned
             partner's; :func:`_turn_race`), ``polish_runs``, the runs
@@ -670,15 +671,17 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
             winner = best_judged(race, by)
         if n_draws > 1:  # judged by the mean over each candidate's draws
             winner = best_judged([{by: float(np.mean([r[by]] + r["draws"]))} for r in race], by)
+        def apart_from(k):  # each raced map's distance from run k's
+            return [maps_apart(source, target, race[k]["result"].p2p, r["result"].p2p) for r in race]
+
         picked = winner
-        if margin > 0 or s.align_race_extremity_margin > 0:
-            for r in race:
-                r["apart"] = maps_apart(source, target, race[picked]["result"].p2p, r["result"].p2p)
+        if margin > 0 or s.align_race_extremity_margin > 0:  # recorded: the distances from the race's pick
+            for r, a in zip(race, apart_from(picked)):
+                r["apart"] = a
         if margin > 0:  # a clearly less mixing swap of the pick's map overrules the race's criterion
             winner = overrule_pick(race, winner, by="mixing", margin=margin, apart=s.align_race_mixing_apart)
         if s.align_race_extremity_margin > 0:  # then one that lays the extremities on their like
-            apart = [r["apart"] if winner == picked else
-                     maps_apart(source, target, race[winner]["result"].p2p, r["result"].p2p) for r in race]
+            apart = [r["apart"] for r in race] if winner == picked else apart_from(winner)
             winner = overrule_pick([{**r, "apart": a} for r, a in zip(race, apart)], winner, by="extremity",
                                    margin=s.align_race_extremity_margin, apart=s.align_race_mixing_apart,
                                    below=s.align_race_extremity_fit)

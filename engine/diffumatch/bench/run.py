@@ -228,7 +228,7 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
                                        "coverage": round(r["coverage"], 4),
                                        "rigidity": round(r["rigidity"], 4),
                                        "signatures": round(r["signatures"], 4),
-                                       **({"extremity": round(r["extremity"], 4)} if "extremity" in r else {}),
+                                       "extremity": round(r["extremity"], 4),
                                        **({key: round(r[key], 4) for key in ("mixing", "apart") if key in r}),
                                        **({"turned": r["turned"]} if "turned" in r else {}),
                                        "polish_runs": r["polish_runs"],
