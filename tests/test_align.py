@@ -211,6 +211,36 @@ def test_full_mode_polish_reruns_from_the_refit_and_keeps_the_kept_runs_map(smal
     assert first.align_polish == []  # 0 turns it off
 
 
+def test_full_mode_aligned_by_the_fast_mode_runs_the_optimiser_once_from_its_rotation(small_creature):
+    from diffumatch.diffusionnet import FeatureNetSettings
+    from diffumatch.pipeline import FAST_ALIGN_METHOD, FAST_ALIGN_SHARE, MatchSettings, match
+    from diffumatch.zeroshot import ZeroShotSettings
+
+    src, tgt, R = _rotated_elongated_pair(small_creature)
+    zs = ZeroShotSettings(iterations=2, net=FeatureNetSettings(k_eig=60))
+    settings = MatchSettings(zero_shot=zs, align="auto", align_full="fast", align_search=2)
+    stages = []
+    out = match(src, tgt, "diffumatch", settings, progress=lambda s, fr: stages.append((s, fr)))
+    # the rotation is the fast mode's alignment's, whose records it keeps
+    fast = match(src, tgt, FAST_ALIGN_METHOD, MatchSettings(zero_shot=zs, align="auto", align_search=2,
+                                                            mirror_check=False))
+    assert np.allclose(out.rotation, fast.rotation)
+    assert _angle_deg(out.rotation, R) < 30.0
+    assert len(out.align_race) == len(fast.align_race) > 0 and out.align_race_winner == fast.align_race_winner
+    assert len(out.align_search) == len(fast.align_search) == 2
+    # and the map is one optimisation from that rotation: no probes, no raced or polished runs
+    again = match(src, tgt, "diffumatch", MatchSettings(zero_shot=zs), source_rotation=out.rotation)
+    assert np.array_equal(again.p2p, out.p2p) and out.method == "diffumatch"
+    assert len(out.align_polish) == len(fast.align_polish)  # the fast mode's polish, not whole runs
+    assert "align" in out.timings and "align_race" not in out.timings
+    aligning = [fr for s, fr in stages if s.startswith("aligning by the fast mode: ")]
+    rest = [fr for s, fr in stages if not s.startswith("aligning by the fast mode: ")]
+    assert aligning and max(aligning) <= FAST_ALIGN_SHARE + 1e-9 <= min(rest)
+    assert [fr for _, fr in stages] == sorted(fr for _, fr in stages)
+    with pytest.raises(ValueError, match="align_full"):
+        match(src, tgt, "diffumatch", MatchSettings(zero_shot=zs, align="auto", align_full="guess"))
+
+
 def test_fast_mode_races_distinct_candidates_and_keeps_the_winners_rotation(small_creature):
     from diffumatch.pipeline import MatchSettings, match
 

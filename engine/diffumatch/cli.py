@@ -23,7 +23,7 @@ def _degrees_list(text: str) -> tuple:
 
 
 # the --align-* options, as settings names
-ALIGN_OPTIONS = ("align_race_ratio", "align_race_by", "align_fast_race_by", "align_race_mixing_margin",
+ALIGN_OPTIONS = ("align_full", "align_race_ratio", "align_race_by", "align_fast_race_by", "align_race_mixing_margin",
                  "align_race_mixing_step", "align_race_mixing_apart", "align_race_extremity_margin",
                  "align_race_extremity_fit", "align_race_samples", "align_turn_margin", "align_turn_coverage_gap",
                  "align_turn_each", "align_turn_samples", "align_search", "align_search_deg", "align_search_samples",
@@ -270,7 +270,7 @@ def cmd_demo_meshes(args) -> int:
 def build_parser() -> argparse.ArgumentParser:
     from .align import POLISH_CRITERIA, RACE_CRITERIA
     from .distill import ESTIMATORS
-    from .pipeline import ALIGN_MODES, MASK_KINDS, METHODS, MODE_ALIASES, MatchSettings
+    from .pipeline import ALIGN_MODES, FULL_ALIGNMENTS, MASK_KINDS, METHODS, MODE_ALIASES, MatchSettings
     from .prior.denoiser import DiTConfig
     from .prior.precond import PRECONDS
     from .prior.train import TrainConfig
@@ -296,6 +296,10 @@ def build_parser() -> argparse.ArgumentParser:
                         help=f"rigid pre-alignment of the source (default {align_default}): auto finds it from "
                              "scratch; refine only refines the orientation the meshes have (no 180-degree turns), "
                              "for meshes that already face roughly the same way")
+        sp.add_argument("--align-full", default=None, choices=list(FULL_ALIGNMENTS),
+                        help="full mode with --align auto: probes chooses the rotation by short runs of the "
+                             "optimiser and races whole runs; fast takes the fast mode's alignment and runs the "
+                             "optimiser once (default %s)" % MatchSettings.align_full)
         sp.add_argument("--align-race-ratio", type=float, default=None, metavar="R",
                         help="full mode with --align auto: also run to the end the candidate rotation whose "
                              "probe map is within R of the best one's distortion (default %g; 0 turns it off)"

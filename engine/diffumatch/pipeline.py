@@ -57,6 +57,9 @@ class MatchSettings:
     align: str = "none"            # "auto": estimate a rigid source rotation first (align.py); "refine": keep the
     # source's orientation as given (or the caller's source_rotation) and only refine it: the polish refits and
     # the search's small turns, no principal-axis candidates and no 180-degree turn checks (ALIGN_MODES)
+    align_full: str = "probes"     # full mode with align "auto": "probes" chooses the rotation by probe runs of the
+    # optimiser and races whole runs; "fast" takes the whole alignment of the fast mode (learned mask) and runs the
+    # optimiser once from its rotation (_align_by_fast_mode; FULL_ALIGNMENTS)
     align_probe_steps: int = 10    # full mode: choose the rotation by short runs of this many steps (0: cheap score)
     align_race_ratio: float = 2.0  # full mode: also run to the end the candidate whose probe came this close (0: off);
     # 2 rather than 1.5: rotated FAUST_r, first 40, 2.57 against 3.81 (docs/BENCHMARKS.md, alignment)
@@ -169,6 +172,10 @@ class Correspondence:
             ``polish_runs`` and ``search_runs`` and whether its race, turn check and search
             changed the rotation (``race_changed``, ``turned``, ``search_moved``). The other
             ``align_*`` records stay empty: their maps live on the copies.
+
+        In the full mode aligned by the fast mode (``MatchSettings.align_full`` "fast") the
+        ``align_*`` records are the fast mode's alignment's (:func:`_align_by_fast_mode`): their
+        maps are the fast mode's, and the optimiser ran once, from the rotation it kept.
     """
 
     p2p: np.ndarray
@@ -354,6 +361,7 @@ METHODS = ("spatial-nearest", "ini-zoomout-laplacian", "ini-zoomout-resolvent", 
 #: so it cannot turn a figure front to back, for meshes that already face roughly the same way; "none"
 #: matches them as given.
 ALIGN_MODES = ("auto", "refine", "none")
+FULL_ALIGNMENTS = ("probes", "fast")  # MatchSettings.align_full
 MODE_ALIASES = {"laplacian": "ini-zoomout-laplacian", "resolvent": "ini-zoomout-resolvent",
                 "fast": "ini-zoomout-diffmask", "full": "diffumatch"}
 NEEDS_PRIOR = ("ini-zoomout-diffmask", "diffumatch")
@@ -758,6 +766,28 @@ def _align_on_proxies(source: PreparedShape, target: PreparedShape, method: str,
     return coarse.rotation, record
 
 
+FAST_ALIGN_SHARE = 0.3  # full mode aligned by the fast mode: the alignment's share of the progress bar
+FAST_ALIGN_METHOD = "ini-zoomout-diffmask"  # the fast mode whose alignment the full mode takes
+
+
+def _align_by_fast_mode(source: PreparedShape, target: PreparedShape, settings: MatchSettings, prior,
+                        progress: ProgressFn | None, should_cancel) -> Correspondence:
+    """The full mode's alignment with ``settings.align_full`` "fast": the whole alignment of the
+    fast mode (:data:`FAST_ALIGN_METHOD`: candidates, race, polish, turn checks, search; on
+    coarse copies where ``settings.align_proxy`` says so), whose result's ``rotation`` the
+    optimiser then runs from, once.
+
+    The probe alignment (``"probes"``) races whole runs of the optimiser, and each of its
+    candidates, runners-up and polish rounds costs about as much as the match itself; the
+    fast mode's runs are maps of a random network, a fraction of one optimisation each. Returns
+    the fast mode's :class:`Correspondence` (its map is not used; its ``align_*`` records are the
+    alignment's).
+    """
+    return match(source, target, FAST_ALIGN_METHOD, replace(settings, mirror_check=False),
+                 _scaled_progress(progress, 0.0, FAST_ALIGN_SHARE, "aligning by the fast mode: "), should_cancel,
+                 prior)
+
+
 def match(source: PreparedShape, target: PreparedShape, method: str = "ini-zoomout-resolvent",
           settings: MatchSettings | None = None, progress: ProgressFn | None = None,
           should_cancel: Callable[[], bool] | None = None, prior=None,
@@ -791,9 +821,11 @@ def match(source: PreparedShape, target: PreparedShape, method: str = "ini-zoomo
             prior = load_prior(settings.prior_path, settings.device)
         if settings.align not in ALIGN_MODES:
             raise ValueError(f"align must be one of {', '.join(ALIGN_MODES)}, not '{settings.align}'")
+        if settings.align_full not in FULL_ALIGNMENTS:
+            raise ValueError(f"align_full must be one of {', '.join(FULL_ALIGNMENTS)}, not '{settings.align_full}'")
         if settings.align_race_mask and settings.align_race_mask not in MASK_KINDS:
             raise ValueError(f"race mask must be one of {', '.join(MASK_KINDS)}, not '{settings.align_race_mask}'")
-        rotation, t_align, alignment, proxy_record = source_rotation, 0.0, None, {}
+        rotation, t_align, alignment, proxy_record, by_fast = source_rotation, 0.0, None, {}, None
         if settings.align == "refine":
             # the orientation given is the start: no candidates, no race, and no turn check, which
             # could turn the source 180 degrees; the polish and the search refine it
@@ -809,6 +841,11 @@ def match(source: PreparedShape, target: PreparedShape, method: str = "ini-zoomo
                                                        should_cancel)
             t_align = time.perf_counter() - t1
             progress = _scaled_progress(progress, PROXY_SHARE, 1.0)
+        elif rotation is None and settings.align == "auto" and method == "diffumatch" and settings.align_full == "fast":
+            t1 = time.perf_counter()
+            by_fast = _align_by_fast_mode(source, target, settings, prior, progress, should_cancel)
+            rotation, t_align = by_fast.rotation, time.perf_counter() - t1
+            progress = _scaled_progress(progress, FAST_ALIGN_SHARE, 1.0)
         elif rotation is None and settings.align == "auto":
             from .align import estimate_rotation
 
@@ -838,6 +875,10 @@ def match(source: PreparedShape, target: PreparedShape, method: str = "ini-zoomo
         if rotation is not None:
             out.timings["align"] = t_align
         out.align_proxy = proxy_record
+        if by_fast is not None:  # the alignment's records are the fast mode's
+            for key in ("align_race", "align_race_winner", "align_polish", "align_polish_kept", "align_turn",
+                        "align_search", "align_search_kept", "align_proxy"):
+                setattr(out, key, getattr(by_fast, key))
         from .align import MIRROR_THRESHOLD, orientation_score, unmirror
 
         out.orientation = orientation_score(source, target, out.p2p)
