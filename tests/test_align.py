@@ -241,6 +241,29 @@ def test_full_mode_aligned_by_the_fast_mode_runs_the_optimiser_once_from_its_rot
         match(src, tgt, "diffumatch", MatchSettings(zero_shot=zs, align="auto", align_full="guess"))
 
 
+def test_full_mode_aligned_by_the_fast_mode_races_whole_runs_from_close_rivals(small_creature):
+    from diffumatch.align import map_coverage
+    from diffumatch.diffusionnet import FeatureNetSettings
+    from diffumatch.pipeline import MatchSettings, match
+    from diffumatch.zeroshot import ZeroShotSettings
+
+    src, tgt, R = _rotated_elongated_pair(small_creature)
+    zs = ZeroShotSettings(iterations=2, net=FeatureNetSettings(k_eig=60))
+    base = dict(zero_shot=zs, align="auto", align_full="fast", align_search=0, align_polish=0)
+    one = match(src, tgt, "diffumatch", MatchSettings(**base))
+    assert one.align_full_race == [] and len(one.align_race) > 1  # the fast race's maps were not close
+    # every other raced map a rival: each gets a whole run, and the best covering final map is kept
+    out = match(src, tgt, "diffumatch", MatchSettings(**base, align_full_race_gap=np.inf, align_race_mixing_apart=0.0))
+    assert len(out.align_full_race) == len(out.align_race) and "align_race" in out.timings
+    assert np.array_equal(out.align_full_race[0]["p2p"], one.p2p)  # the kept rotation's run comes first
+    coverages = [r["coverage"] for r in out.align_full_race]
+    assert out.align_full_race_winner == int(np.argmax(coverages))
+    assert np.isclose(map_coverage(src, out.p2p), max(coverages))
+    assert len(out.align_polish) == len(one.align_polish)  # the fast mode's records; no whole-run polish
+    again = match(src, tgt, "diffumatch", MatchSettings(zero_shot=zs), source_rotation=out.rotation)
+    assert np.array_equal(again.p2p, out.p2p)
+
+
 def test_fast_mode_races_distinct_candidates_and_keeps_the_winners_rotation(small_creature):
     from diffumatch.pipeline import MatchSettings, match
 

@@ -23,8 +23,8 @@ def _degrees_list(text: str) -> tuple:
 
 
 # the --align-* options, as settings names
-ALIGN_OPTIONS = ("align_full", "align_race_ratio", "align_race_by", "align_fast_race_by", "align_race_mixing_margin",
-                 "align_race_mixing_step", "align_race_mixing_apart", "align_race_extremity_margin",
+ALIGN_OPTIONS = ("align_full", "align_full_race_gap", "align_race_ratio", "align_race_by", "align_fast_race_by",
+                 "align_race_mixing_margin", "align_race_mixing_step", "align_race_mixing_apart", "align_race_extremity_margin",
                  "align_race_extremity_fit", "align_race_samples", "align_turn_margin", "align_turn_coverage_gap",
                  "align_turn_each", "align_turn_samples", "align_search", "align_search_deg", "align_search_samples",
                  "align_search_each", "align_fast_race", "align_race_draws", "align_race_mask", "align_polish",
@@ -300,6 +300,10 @@ def build_parser() -> argparse.ArgumentParser:
                         help="full mode with --align auto: probes chooses the rotation by short runs of the "
                              "optimiser and races whole runs; fast takes the fast mode's alignment and runs the "
                              "optimiser once (default %s)" % MatchSettings.align_full)
+        sp.add_argument("--align-full-race-gap", type=float, default=None, metavar="G",
+                        help="with --align-full fast: a map of the fast mode's race at least --align-race-mixing-apart "
+                             "from the kept one's that covers within G of it gets a whole run too, and the final maps "
+                             "race (default %g; 0: off)" % MatchSettings.align_full_race_gap)
         sp.add_argument("--align-race-ratio", type=float, default=None, metavar="R",
                         help="full mode with --align auto: also run to the end the candidate rotation whose "
                              "probe map is within R of the best one's distortion (default %g; 0 turns it off)"

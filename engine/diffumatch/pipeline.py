@@ -60,6 +60,9 @@ class MatchSettings:
     align_full: str = "probes"     # full mode with align "auto": "probes" chooses the rotation by probe runs of the
     # optimiser and races whole runs; "fast" takes the whole alignment of the fast mode (learned mask) and runs the
     # optimiser once from its rotation (_align_by_fast_mode; FULL_ALIGNMENTS)
+    align_full_race_gap: float = 0.01  # with align_full "fast", > 0: a map of the fast mode's race at least
+    # align_race_mixing_apart from the kept one's that covers the source within this much of it gets a whole run
+    # too, and the final maps race by align_race_by (_fast_rivals); 0: one run
     align_probe_steps: int = 10    # full mode: choose the rotation by short runs of this many steps (0: cheap score)
     align_race_ratio: float = 2.0  # full mode: also run to the end the candidate whose probe came this close (0: off);
     # 2 rather than 1.5: rotated FAUST_r, first 40, 2.57 against 3.81 (docs/BENCHMARKS.md, alignment)
@@ -175,7 +178,10 @@ class Correspondence:
 
         In the full mode aligned by the fast mode (``MatchSettings.align_full`` "fast") the
         ``align_*`` records are the fast mode's alignment's (:func:`_align_by_fast_mode`): their
-        maps are the fast mode's, and the optimiser ran once, from the rotation it kept.
+        maps are the fast mode's, and the optimiser ran from the rotation it kept.
+        align_full_race: there, where close rivals of the fast mode's race got whole runs too
+        (:func:`_fast_rivals`), per run (the kept rotation's first) the final map's judges and
+        ``p2p`` as in ``align_race``; align_full_race_winner: the index of the run kept.
     """
 
     p2p: np.ndarray
@@ -195,6 +201,8 @@ class Correspondence:
     align_search: list = field(default_factory=list)
     align_search_kept: int = -1
     align_proxy: dict = field(default_factory=dict)
+    align_full_race: list = field(default_factory=list)
+    align_full_race_winner: int = 0
 
 
 def shape_coefficients(net, shape: PreparedShape, k: int, device, rotation: np.ndarray | None = None) -> torch.Tensor:
@@ -463,7 +471,8 @@ def _polish(out: Correspondence, run, source, target, rounds: int, min_deg: floa
 
 
 def _record_race(out: Correspondence, race: list, winner: int) -> None:
-    out.align_race = [{"distortion": r["distortion"], "orientation": r["orientation"], "coverage": r["coverage"],
+    out.align_race = [{"rotation": r["rotation"], "distortion": r["distortion"], "orientation": r["orientation"],
+                       "coverage": r["coverage"],
                        "rigidity": r["rigidity"], "signatures": r["signatures"], "extremity": r["extremity"],
                        **({key: r[key] for key in ("mixing", "apart", "turned") if key in r}),
                        "polish_runs": max(len(r["result"].align_polish) - 1, 0),
@@ -788,6 +797,26 @@ def _align_by_fast_mode(source: PreparedShape, target: PreparedShape, settings: 
                  prior)
 
 
+def _fast_rivals(by_fast: Correspondence, source: PreparedShape, target: PreparedShape,
+                 settings: MatchSettings) -> list:
+    """The rotations (3, 3) of the fast mode's raced maps that the full mode also runs from, with
+    ``settings.align_full_race_gap`` > 0: those whose map is at least
+    ``settings.align_race_mixing_apart`` from the kept one's (:func:`~diffumatch.align.maps_apart`,
+    a front/back or head/tail swap of it) and covers the source within the gap of it. A race
+    that close is a near tie: on TOSCA_r cat0 -> cat2 the fast mode kept a cat's head/tail swap
+    over the right map by 0.0022 of coverage. Whole runs are judged like the probe alignment's
+    race (``settings.align_race_by``)."""
+    from .align import maps_apart
+
+    race, w = by_fast.align_race, by_fast.align_race_winner
+    if settings.align_full_race_gap <= 0 or not race:
+        return []
+    kept = race[w]
+    return [r["rotation"] for k, r in enumerate(race)
+            if k != w and r["coverage"] >= kept["coverage"] - settings.align_full_race_gap
+            and maps_apart(source, target, kept["p2p"], r["p2p"]) >= settings.align_race_mixing_apart]
+
+
 def match(source: PreparedShape, target: PreparedShape, method: str = "ini-zoomout-resolvent",
           settings: MatchSettings | None = None, progress: ProgressFn | None = None,
           should_cancel: Callable[[], bool] | None = None, prior=None,
@@ -844,7 +873,14 @@ def match(source: PreparedShape, target: PreparedShape, method: str = "ini-zoomo
         elif rotation is None and settings.align == "auto" and method == "diffumatch" and settings.align_full == "fast":
             t1 = time.perf_counter()
             by_fast = _align_by_fast_mode(source, target, settings, prior, progress, should_cancel)
-            rotation, t_align = by_fast.rotation, time.perf_counter() - t1
+            rotation, rivals = by_fast.rotation, _fast_rivals(by_fast, source, target, settings)
+            if rivals:  # whole runs race; the fast mode has refitted every rotation, so no full-mode polish
+                from .align import Alignment, MapDistortion
+
+                alignment = Alignment(rotation, float("nan"), [], len(by_fast.align_race), rivals,
+                                      MapDistortion(source, target))
+                settings = replace(settings, align_polish_full=0)
+            t_align = time.perf_counter() - t1
             progress = _scaled_progress(progress, FAST_ALIGN_SHARE, 1.0)
         elif rotation is None and settings.align == "auto":
             from .align import estimate_rotation
@@ -875,7 +911,8 @@ def match(source: PreparedShape, target: PreparedShape, method: str = "ini-zoomo
         if rotation is not None:
             out.timings["align"] = t_align
         out.align_proxy = proxy_record
-        if by_fast is not None:  # the alignment's records are the fast mode's
+        if by_fast is not None:  # the alignment's records are the fast mode's, a race of whole runs its own
+            out.align_full_race, out.align_full_race_winner = out.align_race, out.align_race_winner
             for key in ("align_race", "align_race_winner", "align_polish", "align_polish_kept", "align_turn",
                         "align_search", "align_search_kept", "align_proxy"):
                 setattr(out, key, getattr(by_fast, key))

@@ -303,7 +303,7 @@ def run_job(job: dict, progress: Progress) -> dict:
             # and the kept map gave way to its turned partner (fast modes; align.turned_partner); with the
             # alignment on coarse copies (MatchSettings.align_proxy) its record says so
             "align_race_changed": bool(corr.align_proxy["race_changed"] if corr.align_proxy
-                                       else corr.align_race_winner != 0),
+                                       else corr.align_race_winner != 0 or corr.align_full_race_winner != 0),
             "align_turned": bool(corr.align_proxy["turned"] if corr.align_proxy
                                  else corr.align_turn.get("turned", False)),
             "mirrored": bool(np.isfinite(corr.orientation) and corr.orientation < MIRROR_THRESHOLD),

@@ -252,6 +252,11 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
                    **({"align_search": [{"coverage": round(r["coverage"], 4), "degrees": r["degrees"],
                                          "error_x100": error_x100(r["p2p"])} for r in corr.align_search],
                        "align_search_kept": corr.align_search_kept} if corr.align_search else {}),
+                   # the full mode aligned by the fast mode: the whole runs of its race, if any
+                   **({"align_full_race": [{"coverage": round(r["coverage"], 4),
+                                            "orientation": round(r["orientation"], 4),
+                                            "error_x100": error_x100(r["p2p"])} for r in corr.align_full_race],
+                       "align_full_race_winner": corr.align_full_race_winner} if corr.align_full_race else {}),
                    # the alignment on coarse copies (MatchSettings.align_proxy): its runs' maps live there
                    **({"align_proxy": corr.align_proxy} if corr.align_proxy else {}),
                    **probe,
@@ -293,10 +298,15 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
     if races:  # full mode: pairs whose close runner-up was run to the end, and how often it won
         summary["align_raced_pairs"] = len(races)
         summary["align_race_changed_pairs"] = int(sum(r.get("align_race_winner", 0) != 0 for r in races))
+    full_raced = [r for r in records if "align_full_race" in r]
+    if full_raced:  # the full mode aligned by the fast mode: pairs whose close rivals got whole runs too
+        summary["align_full_raced_pairs"] = len(full_raced)
+        summary["align_full_race_changed_pairs"] = int(sum(r["align_full_race_winner"] != 0 for r in full_raced))
     polished = [r for r in records if "align_polish" in r]
     if polished:  # with alignment: polish runs per pair, and pairs whose kept rotation it changed
         summary["align_polish_runs_per_pair"] = float(np.mean([len(r["align_polish"]) - 1 for r in polished]))
-        fast = MODE_ALIASES.get(method, method) != "diffumatch"
+        # the fast modes' alignment, also the full mode's with align_full "fast" (its records are the fast mode's)
+        fast = MODE_ALIASES.get(method, method) != "diffumatch" or settings.align_full == "fast"
         if fast and all("polish_runs" in x for r in races for x in r["align_race"]):  # each candidate polished
             summary["align_runs_per_pair"] = float(np.mean(
                 [sum(1 + x["polish_runs"] + len(x.get("draws", [])) for x in r["align_race"]) if "align_race" in r
