@@ -24,8 +24,9 @@ def _degrees_list(text: str) -> tuple:
 
 # the --align-* options, as settings names
 ALIGN_OPTIONS = ("align_full", "align_full_race_gap", "align_race_ratio", "align_race_by", "align_fast_race_by",
-                 "align_race_mixing_margin", "align_race_mixing_step", "align_race_mixing_apart", "align_race_extremity_margin",
-                 "align_race_extremity_fit", "align_race_samples", "align_turn_margin", "align_turn_coverage_gap",
+                 "align_race_mixing_margin", "align_race_mixing_step", "align_race_mixing_apart",
+                 "align_race_extremity_margin", "align_race_extremity_fit", "align_race_samples", "align_turn_margin",
+                 "align_turn_coverage_gap",
                  "align_turn_each", "align_turn_samples", "align_search", "align_search_deg", "align_search_samples",
                  "align_search_each", "align_fast_race", "align_race_draws", "align_race_mask", "align_polish",
                  "align_polish_full", "align_polish_full_min_deg", "align_proxy")
