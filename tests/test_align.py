@@ -264,6 +264,26 @@ def test_full_mode_aligned_by_the_fast_mode_races_whole_runs_from_close_rivals(s
     assert np.array_equal(again.p2p, out.p2p)
 
 
+def test_fast_rivals_are_close_swaps_of_a_race_its_criterion_decided(small_creature):
+    from diffumatch.pipeline import Correspondence, MatchSettings, _fast_rivals
+
+    src, tgt, _ = _rotated_elongated_pair(small_creature)
+    far = int(np.argmax(np.linalg.norm(src.verts - src.verts[0], axis=1)))
+    maps = [np.zeros(tgt.n_verts, np.int64), np.full(tgt.n_verts, far, np.int64)]  # far apart
+    turns = [np.eye(3), np.diag([-1.0, -1.0, 1.0])]
+
+    def rivals(winner, gap=0.01):
+        race = [{"coverage": c, "p2p": p, "rotation": R} for c, p, R in zip((0.700, 0.705), maps, turns)]
+        fast = Correspondence(maps[winner], np.zeros((0, 0)), np.zeros((0, 0)), "ini-zoomout-diffmask",
+                              align_race=race, align_race_winner=winner)
+        return _fast_rivals(fast, src, tgt, MatchSettings(align_full="fast", align_full_race_gap=gap))
+
+    assert len(rivals(1)) == 1 and np.array_equal(rivals(1)[0], turns[0])  # within the gap, far apart
+    assert rivals(1, gap=0.001) == []  # not close enough
+    assert rivals(0) == []  # an overrule kept the less covering map: coverage does not judge it again
+    assert rivals(1, gap=0.0) == []  # off
+
+
 def test_fast_mode_races_distinct_candidates_and_keeps_the_winners_rotation(small_creature):
     from diffumatch.pipeline import MatchSettings, match
 

@@ -805,11 +805,14 @@ def _fast_rivals(by_fast: Correspondence, source: PreparedShape, target: Prepare
     a front/back or head/tail swap of it) and covers the source within the gap of it. A race
     that close is a near tie: on TOSCA_r cat0 -> cat2 the fast mode kept a cat's head/tail swap
     over the right map by 0.0022 of coverage. Whole runs are judged like the probe alignment's
-    race (``settings.align_race_by``)."""
-    from .align import maps_apart
+    race (``settings.align_race_by``). None where the fast race's own criterion did not keep its
+    winner (an overrule did, :func:`_race_fast`): judged by coverage again, the pick the
+    overrule turned down would come back.
+    """
+    from .align import best_judged, maps_apart
 
     race, w = by_fast.align_race, by_fast.align_race_winner
-    if settings.align_full_race_gap <= 0 or not race:
+    if settings.align_full_race_gap <= 0 or not race or best_judged(race, settings.align_fast_race_by) != w:
         return []
     kept = race[w]
     return [r["rotation"] for k, r in enumerate(race)
