@@ -16,7 +16,8 @@ class DiffuMatchError(RuntimeError):
 
 def match(source, target, *, mode: str = "fast", uv=True, color=False, vertex_groups: bool = False,
           arap: bool = False, arap_iterations: int = 20, iterations: int = 50, align: str = "auto", seed: int = 0,
-          device: str = "DEFAULT", method: str = "", prior: str = "people-animals") -> list[str]:
+          device: str = "DEFAULT", method: str = "", prior: str = "people-animals",
+          align_full: str = "probes") -> list[str]:
     """Match ``source`` to ``target`` (objects or names) and write the results onto ``target``.
 
     Args:
@@ -28,6 +29,8 @@ def match(source, target, *, mode: str = "fast", uv=True, color=False, vertex_gr
         iterations: optimisation steps of the full mode.
         align: "auto" (estimate a rigid rotation of the source first), "refine" (only refine the
             objects' world orientation by small turns) or "none".
+        align_full: how "auto" aligns in the full mode: "probes" (trial runs of the optimiser) or
+            "fast" (the learned-mask fast mode's alignment, then one optimisation; quicker).
         prior: the learned prior of the "learned" and "full" modes: "people-animals" (default) or "people".
     Returns:
         What was created (e.g. ``["UV map 'DiffuMatch_UV'"]``).
@@ -43,7 +46,7 @@ def match(source, target, *, mode: str = "fast", uv=True, color=False, vertex_gr
                   uv_map=uv if isinstance(uv, str) else "", transfer_color=bool(color),
                   color_attribute=color if isinstance(color, str) else "", transfer_vertex_groups=vertex_groups,
                   arap=arap, arap_iterations=arap_iterations, iterations=iterations, align=align.upper(), seed=seed,
-                  device=device, method=method, prior=prior)
+                  align_full=align_full.upper(), device=device, method=method, prior=prior)
     try:
         result = bpy.ops.diffumatch.match_selected("EXEC_DEFAULT", **kwargs)
     except RuntimeError as exc:  # the operator's ERROR report

@@ -37,6 +37,9 @@ def parse(argv):
     p.add_argument("--align", default="auto", choices=["auto", "refine", "none"],
                    help="rigid pre-alignment of the source (default auto; refine: only small turns of the "
                         "objects' world orientation)")
+    p.add_argument("--align-full", default="probes", choices=["probes", "fast"],
+                   help="how --align auto aligns in --mode full: trial runs of the optimiser (default) or the "
+                        "learned fast mode's alignment, then one optimisation (quicker)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="DEFAULT", choices=["DEFAULT", "cpu", "cuda", "mps"])
     p.add_argument("--engine-python", help="the engine's interpreter (default: preferences / auto-detect)")
@@ -89,7 +92,7 @@ def main(argv) -> int:
             created = dm.match(source, target, mode=args.mode, method=args.method, uv=uv, color=colors,
                                vertex_groups=args.vertex_groups, arap=args.arap,
                                arap_iterations=args.arap_iterations, iterations=args.iterations, align=args.align, seed=args.seed,
-                               device=args.device, prior=args.prior)
+                               align_full=args.align_full, device=args.device, prior=args.prior)
         except dm.DiffuMatchError as exc:
             print(f"diffumatch batch: error: {exc}", file=sys.stderr)
             return 1

@@ -169,7 +169,8 @@ class MatchJob:
             job = {"format": 1, "source": "source.npz", "target": "target.npz", "output": "result.npz",
                    "source_name": self.source.name, "target_name": self.target.name,
                    "mode": op.method or op.mode, "seed": op.seed, "device": device, "cache_dir": cache,
-                   "iterations": op.iterations, "align": op.align.lower(), "prior": op.prior,
+                   "iterations": op.iterations, "align": op.align.lower(),
+                   "align_full": op.align_full.lower(), "prior": op.prior,
                    "transfer": {"uv": bool(plan["uv"]), "color": plan["color_domain"],
                                 "vertex_groups": plan["vertex_groups"]},
                    "arap": {"enabled": bool(plan["arap"]), "iterations": op.arap_iterations}}
@@ -259,6 +260,13 @@ def _settings_props() -> dict:
                                     "meshes that already face roughly the same way; it never turns the source "
                                     "front to back"),
                ("NONE", "None", "Trust the objects' world orientation")])
+    ann["align_full"] = bpy.props.EnumProperty(
+        name="Full-Mode Alignment", default="PROBES",
+        description="How Auto alignment picks the rotation in Full mode",
+        items=[("PROBES", "Trial Runs", "Short trial runs of the optimiser from each likely rotation, the close "
+                                        "ones run to the end: the more careful on animals, about 3-4x one match"),
+               ("FAST", "Fast Mode's", "The Learned Mask mode's alignment, then one optimisation from its "
+                                       "rotation: about 1.3-1.5x one match, the better on people")])
     ann["prior"] = bpy.props.EnumProperty(name="Learned Prior", items=PRIORS, default="people-animals",
                                           description="The learned prior of the Learned Mask and Full modes")
     ann["seed"] = bpy.props.IntProperty(name="Seed", default=0, min=0, description="Seed of the random features")
@@ -267,7 +275,7 @@ def _settings_props() -> dict:
 
 
 SETTING_NAMES = ("mode", "transfer_uv", "uv_map", "transfer_color", "color_attribute", "transfer_vertex_groups",
-                 "arap", "arap_iterations", "iterations", "align", "prior", "seed", "device")
+                 "arap", "arap_iterations", "iterations", "align", "align_full", "prior", "seed", "device")
 
 
 class DIFFUMATCH_PG_settings(bpy.types.PropertyGroup):

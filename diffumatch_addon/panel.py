@@ -80,6 +80,9 @@ class DIFFUMATCH_PT_advanced(bpy.types.Panel):
         layout.prop(s, "iterations")
         layout.prop(s, "prior")
         layout.prop(s, "align")
+        row = layout.row()
+        row.active = s.mode == "full" and s.align == "AUTO"  # the others never read it
+        row.prop(s, "align_full")
         layout.prop(s, "arap_iterations")
         layout.prop(s, "seed")
         layout.prop(s, "device")

@@ -202,6 +202,21 @@ def test_service_full_mode_aligns_by_probe_runs_when_asked(tmp_path):
     assert r.returncode == 2 and "align" in lines[-1]["error"] and lines[-1]["kind"] == "bad_input"
 
 
+def test_service_full_mode_aligns_by_the_fast_mode_when_asked(tmp_path):
+    pytest.importorskip("safetensors")
+    job, _, tgt = write_job(str(tmp_path), mode="full", iterations=2, align="auto", align_full="fast",
+                            arap={"enabled": False})
+    r, lines = run_service(job, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    stages = [ln["stage"] for ln in lines if "stage" in ln]
+    assert any(s.startswith("Matching: aligning by the fast mode") for s in stages)
+    assert not any(s.startswith("Matching: aligning, candidate") for s in stages)  # no trial runs
+    assert np.load(tmp_path / "result.npz", allow_pickle=False)["p2p"].shape == (len(tgt["verts"]),)
+    job, _, _ = write_job(str(tmp_path), mode="full", align="auto", align_full="quick")
+    r, lines = run_service(job)
+    assert r.returncode == 2 and "align_full" in lines[-1]["error"] and lines[-1]["kind"] == "bad_input"
+
+
 def test_service_runs_a_named_prior_and_refuses_an_unknown_one(tmp_path):
     pytest.importorskip("safetensors")
     job, _, tgt = write_job(str(tmp_path), mode="learned", prior="people", arap={"enabled": False})

@@ -16,6 +16,9 @@ Job file (JSON; paths relative to the job file's folder)::
      "iterations": 50,                    # full mode: zero-shot optimisation steps (optional)
      "align": "auto" | "refine" | "none", # rigid pre-alignment of the source (optional, default none;
                                           # pipeline.ALIGN_MODES)
+     "align_full": "probes" | "fast",     # full mode with align "auto": trial runs of the optimiser, or the
+                                          # fast mode's alignment then one run (optional, default probes;
+                                          # pipeline.FULL_ALIGNMENTS)
      "mirror_check": true,                # replace a mirrored map (optional, default true)
      "prior": "people-animals",           # a shipped prior's name (optional, default
                                           # prior.weights.DEFAULT_PRIOR; SHIPPED_PRIORS)
@@ -249,7 +252,7 @@ def run_job(job: dict, progress: Progress) -> dict:
 
     from .mesh import MeshError
     from .outputs.proxy import DEFAULT_BUDGET, match_large
-    from .pipeline import ALIGN_MODES, Cancelled, MatchSettings
+    from .pipeline import ALIGN_MODES, FULL_ALIGNMENTS, Cancelled, MatchSettings
     from .prior.weights import DEFAULT_PRIOR, SHIPPED_PRIORS
     from .spectral import atomic_save_npz
 
@@ -261,6 +264,7 @@ def run_job(job: dict, progress: Progress) -> dict:
     if job.get("iterations"):
         settings.zero_shot.iterations = int(job["iterations"])
     settings.align = str(job.get("align") or "none")
+    settings.align_full = str(job.get("align_full") or settings.align_full)
     settings.mirror_check = bool(job.get("mirror_check", True))
     settings.zoomout_samples = int(job.get("zoomout_samples", ZOOMOUT_SAMPLES))
     settings.prior_path = str(job.get("prior") or DEFAULT_PRIOR)
@@ -270,6 +274,9 @@ def run_job(job: dict, progress: Progress) -> dict:
         raise ServiceError("zoomout_samples must be 0 (exact) or a sample count", "bad_input")
     if settings.align not in ALIGN_MODES:
         raise ServiceError(f"align must be one of {', '.join(ALIGN_MODES)}, not '{settings.align}'", "bad_input")
+    if settings.align_full not in FULL_ALIGNMENTS:
+        raise ServiceError(f"align_full must be one of {', '.join(FULL_ALIGNMENTS)}, not '{settings.align_full}'",
+                           "bad_input")
 
     def match_progress(stage, frac):
         if stage != "done":

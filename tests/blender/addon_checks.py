@@ -299,9 +299,10 @@ def python_api():
 def learned_mask_mode():
     # the panel's "Fast, Learned Mask" runs the engine's fast mode (the shipped prior's mask)
     src, tgt = pair()
-    assert run(mode="learned", method="", transfer_uv=True, align="NONE") == {"FINISHED"}
+    assert run(mode="learned", method="", transfer_uv=True, align="NONE", align_full="FAST") == {"FINISHED"}
     with open(os.path.join(last_job(), "job.json")) as fh:
-        assert json.load(fh)["mode"] == "learned"
+        job = json.load(fh)
+    assert job["mode"] == "learned" and job["align_full"] == "fast"  # passed on; only the full mode reads it
     assert "DiffuMatch_UV" in tgt.data.uv_layers
     return "ini-zoomout-diffmask"
 
