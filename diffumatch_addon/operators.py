@@ -264,9 +264,10 @@ def _settings_props() -> dict:
         name="Full-Mode Alignment", default="PROBES",
         description="How Auto alignment picks the rotation in Full mode",
         items=[("PROBES", "Trial Runs", "Short trial runs of the optimiser from each likely rotation, the close "
-                                        "ones run to the end: the more careful on animals, about 3-4x one match"),
+                                        "ones run to the end: about 3x one match"),
                ("FAST", "Fast Mode's", "The Learned Mask mode's alignment, then one optimisation from its "
-                                       "rotation: about 1.3-1.5x one match, the better on people")])
+                                       "rotation: about 1.3-1.5x one match, a little less accurate on most "
+                                       "shapes, more on people in unrelated orientations")])
     ann["prior"] = bpy.props.EnumProperty(name="Learned Prior", items=PRIORS, default="people-animals",
                                           description="The learned prior of the Learned Mask and Full modes")
     ann["seed"] = bpy.props.IntProperty(name="Seed", default=0, min=0, description="Seed of the random features")
