@@ -264,6 +264,39 @@ def test_full_mode_aligned_by_the_fast_mode_races_whole_runs_from_close_rivals(s
     assert np.array_equal(again.p2p, out.p2p)
 
 
+def test_pooled_full_mode_alignment_races_the_fast_modes_rotation_against_the_probes(small_creature):
+    from diffumatch.diffusionnet import FeatureNetSettings
+    from diffumatch.pipeline import FAST_ALIGN_METHOD, POOL_PROBE_SHARE, MatchSettings, match
+    from diffumatch.zeroshot import ZeroShotSettings
+
+    src, tgt, R = _rotated_elongated_pair(small_creature)
+    zs = ZeroShotSettings(iterations=2, net=FeatureNetSettings(k_eig=60))
+    base = dict(zero_shot=zs, align="auto", align_search=0, align_polish=0, align_polish_full=0)
+    probes = match(src, tgt, "diffumatch", MatchSettings(**base))
+    fast = match(src, tgt, FAST_ALIGN_METHOD, MatchSettings(**base, mirror_check=False))
+    # the fast mode's rotation always joins: its whole run is the race's last, judged with the probes' runs
+    stages = []
+    out = match(src, tgt, "diffumatch", MatchSettings(**base, align_full="pooled", align_full_pool_deg=-1.0),
+                progress=lambda s, fr: stages.append((s, fr)))
+    assert np.allclose(out.align_pool["rotation"], fast.rotation)
+    assert out.align_pool["race_index"] == len(out.align_race) - 1 == max(len(probes.align_race) - 1, 0) + 1
+    assert np.allclose(out.align_race[-1]["rotation"], fast.rotation)
+    assert np.array_equal(out.align_race[0]["p2p"], probes.p2p if not probes.align_race
+                          else probes.align_race[0]["p2p"])  # the probes' winner runs first
+    coverages = [r["coverage"] for r in out.align_race]
+    assert out.align_race_winner == int(np.argmax(coverages))
+    again = match(src, tgt, "diffumatch", MatchSettings(zero_shot=zs),
+                  source_rotation=out.align_race[-1]["rotation"])
+    assert np.array_equal(again.p2p, out.align_race[-1]["p2p"])  # a whole run from the fast mode's rotation
+    aligning = [fr for s, fr in stages if s.startswith("aligning by the fast mode: ")]
+    assert aligning and POOL_PROBE_SHARE - 1e-9 <= min(aligning) and max(aligning) <= 0.1 + 1e-9
+    assert [fr for _, fr in stages] == sorted(fr for _, fr in stages)
+    # never that far: the probes' result, with the fast mode's angle to it recorded
+    near = match(src, tgt, "diffumatch", MatchSettings(**base, align_full="pooled", align_full_pool_deg=180.0))
+    assert near.align_pool["race_index"] == -1 and 0.0 <= near.align_pool["degrees"] <= 180.0
+    assert np.array_equal(near.p2p, probes.p2p) and len(near.align_race) == len(probes.align_race)
+
+
 def test_fast_rivals_are_close_swaps_of_a_race_its_criterion_decided(small_creature):
     from diffumatch.pipeline import Correspondence, MatchSettings, _fast_rivals
 

@@ -23,7 +23,7 @@ def _degrees_list(text: str) -> tuple:
 
 
 # the --align-* options, as settings names
-ALIGN_OPTIONS = ("align_full", "align_full_race_gap", "align_race_ratio", "align_race_by", "align_fast_race_by",
+ALIGN_OPTIONS = ("align_full", "align_full_race_gap", "align_full_pool_deg", "align_race_ratio", "align_race_by", "align_fast_race_by",
                  "align_race_mixing_margin", "align_race_mixing_step", "align_race_mixing_apart",
                  "align_race_extremity_margin", "align_race_extremity_fit", "align_race_samples", "align_turn_margin",
                  "align_turn_coverage_gap",
@@ -300,7 +300,12 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--align-full", default=None, choices=list(FULL_ALIGNMENTS),
                         help="full mode with --align auto: probes chooses the rotation by short runs of the "
                              "optimiser and races whole runs; fast takes the fast mode's alignment and runs the "
-                             "optimiser once (default %s)" % MatchSettings.align_full)
+                             "optimiser once; pooled runs both, and the fast mode's rotation joins the probes' race "
+                             "(default %s)" % MatchSettings.align_full)
+        sp.add_argument("--align-full-pool-deg", type=float, default=None, metavar="D",
+                        help="with --align-full pooled: the fast mode's rotation gets a whole run where it is over D "
+                             "degrees from every rotation the probes race (default %g)"
+                        % MatchSettings.align_full_pool_deg)
         sp.add_argument("--align-full-race-gap", type=float, default=None, metavar="G",
                         help="with --align-full fast: a map of the fast mode's race at least --align-race-mixing-apart "
                              "from the kept one's that covers within G of it gets a whole run too, and the final maps "

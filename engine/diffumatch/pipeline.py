@@ -59,7 +59,11 @@ class MatchSettings:
     # the search's small turns, no principal-axis candidates and no 180-degree turn checks (ALIGN_MODES)
     align_full: str = "probes"     # full mode with align "auto": "probes" chooses the rotation by probe runs of the
     # optimiser and races whole runs; "fast" takes the whole alignment of the fast mode (learned mask) and runs the
-    # optimiser once from its rotation (_align_by_fast_mode; FULL_ALIGNMENTS)
+    # optimiser once from its rotation (_align_by_fast_mode; FULL_ALIGNMENTS); "pooled" runs both: the probes, then
+    # the fast mode's alignment, whose rotation joins the probes' race of whole runs where it is over
+    # align_full_pool_deg from every rotation raced (_pool_fast_rotation)
+    align_full_pool_deg: float = 30.0  # with align_full "pooled": how far the fast mode's rotation must be from each
+    # of the probes' raced rotations to get a whole run of its own
     align_full_race_gap: float = 0.01  # with align_full "fast", > 0: a map of the fast mode's race at least
     # align_race_mixing_apart from the kept one's that covers the source within this much of it gets a whole run
     # too, and the final maps race by align_race_by (_fast_rivals); 0: one run
@@ -182,6 +186,10 @@ class Correspondence:
         align_full_race: there, where close rivals of the fast mode's race got whole runs too
         (:func:`_fast_rivals`), per run (the kept rotation's first) the final map's judges and
         ``p2p`` as in ``align_race``; align_full_race_winner: the index of the run kept.
+        align_pool: with ``MatchSettings.align_full`` "pooled" (:func:`_pool_fast_rotation`): the
+        fast mode's ``rotation`` (3, 3), its angle ``degrees`` to the nearest rotation the probes
+        raced, and ``race_index``, its run's index in ``align_race`` (-1: it was that close and
+        got no run). The other ``align_*`` records are the probes'.
     """
 
     p2p: np.ndarray
@@ -203,6 +211,7 @@ class Correspondence:
     align_proxy: dict = field(default_factory=dict)
     align_full_race: list = field(default_factory=list)
     align_full_race_winner: int = 0
+    align_pool: dict = field(default_factory=dict)
 
 
 def shape_coefficients(net, shape: PreparedShape, k: int, device, rotation: np.ndarray | None = None) -> torch.Tensor:
@@ -369,7 +378,7 @@ METHODS = ("spatial-nearest", "ini-zoomout-laplacian", "ini-zoomout-resolvent", 
 #: so it cannot turn a figure front to back, for meshes that already face roughly the same way; "none"
 #: matches them as given.
 ALIGN_MODES = ("auto", "refine", "none")
-FULL_ALIGNMENTS = ("probes", "fast")  # MatchSettings.align_full
+FULL_ALIGNMENTS = ("probes", "fast", "pooled")  # MatchSettings.align_full
 MODE_ALIASES = {"laplacian": "ini-zoomout-laplacian", "resolvent": "ini-zoomout-resolvent",
                 "fast": "ini-zoomout-diffmask", "full": "diffumatch"}
 NEEDS_PRIOR = ("ini-zoomout-diffmask", "diffumatch")
@@ -777,10 +786,13 @@ def _align_on_proxies(source: PreparedShape, target: PreparedShape, method: str,
 
 FAST_ALIGN_SHARE = 0.3  # full mode aligned by the fast mode: the alignment's share of the progress bar
 FAST_ALIGN_METHOD = "ini-zoomout-diffmask"  # the fast mode whose alignment the full mode takes
+POOL_PROBE_SHARE = 0.07  # align_full "pooled": the probes' share of the progress bar; the fast alignment's is the
+# rest of the alignment's 0.1 (the probes take about 3x as long on TOSCA_r)
 
 
 def _align_by_fast_mode(source: PreparedShape, target: PreparedShape, settings: MatchSettings, prior,
-                        progress: ProgressFn | None, should_cancel) -> Correspondence:
+                        progress: ProgressFn | None, should_cancel,
+                        bar: tuple = (0.0, FAST_ALIGN_SHARE)) -> Correspondence:
     """The full mode's alignment with ``settings.align_full`` "fast": the whole alignment of the
     fast mode (:data:`FAST_ALIGN_METHOD`: candidates, race, polish, turn checks, search; on
     coarse copies where ``settings.align_proxy`` says so), whose result's ``rotation`` the
@@ -790,11 +802,10 @@ def _align_by_fast_mode(source: PreparedShape, target: PreparedShape, settings: 
     candidates, runners-up and polish rounds costs about as much as the match itself; the
     fast mode's runs are maps of a random network, a fraction of one optimisation each. Returns
     the fast mode's :class:`Correspondence` (its map is not used; its ``align_*`` records are the
-    alignment's).
+    alignment's). ``bar``: the (start, end) of the progress bar it fills.
     """
     return match(source, target, FAST_ALIGN_METHOD, replace(settings, mirror_check=False),
-                 _scaled_progress(progress, 0.0, FAST_ALIGN_SHARE, "aligning by the fast mode: "), should_cancel,
-                 prior)
+                 _scaled_progress(progress, *bar, "aligning by the fast mode: "), should_cancel, prior)
 
 
 def _fast_rivals(by_fast: Correspondence, source: PreparedShape, target: PreparedShape,
@@ -818,6 +829,30 @@ def _fast_rivals(by_fast: Correspondence, source: PreparedShape, target: Prepare
     return [r["rotation"] for k, r in enumerate(race)
             if k != w and r["coverage"] >= kept["coverage"] - settings.align_full_race_gap
             and maps_apart(source, target, kept["p2p"], r["p2p"]) >= settings.align_race_mixing_apart]
+
+
+def _pool_fast_rotation(alignment, source: PreparedShape, target: PreparedShape, settings: MatchSettings, prior,
+                        progress: ProgressFn | None, should_cancel) -> dict:
+    """``settings.align_full`` "pooled": the fast mode's whole alignment after the probes'
+    (:func:`_align_by_fast_mode`), its rotation appended to ``alignment.runners_up`` (in place)
+    where it is over ``settings.align_full_pool_deg`` from the probes' winner and from each of
+    their runners-up, so that the race of whole runs judges it too.
+
+    Each alignment fails on pairs the other gets right: on the first 40 rotated TOSCA_r pairs
+    the probes keep a head/tail swap of cat2 -> cat3 that the fast mode's alignment does not,
+    and the fast mode's fails on cat1 -> cat2, which the probes get (docs/BENCHMARKS.md, "The
+    probes on this machine"). Returns the :attr:`Correspondence.align_pool` record.
+    """
+    from .align import rotation_angle_deg
+
+    by_fast = _align_by_fast_mode(source, target, settings, prior, progress, should_cancel,
+                                  bar=(POOL_PROBE_SHARE, 0.1))
+    raced = [alignment.rotation] + list(alignment.runners_up)
+    degrees = min(rotation_angle_deg(by_fast.rotation, R) for R in raced)
+    joins = degrees > settings.align_full_pool_deg
+    if joins:
+        alignment.runners_up = list(alignment.runners_up) + [by_fast.rotation]
+    return {"rotation": by_fast.rotation, "degrees": float(degrees), "race_index": len(raced) if joins else -1}
 
 
 def match(source: PreparedShape, target: PreparedShape, method: str = "ini-zoomout-resolvent",
@@ -857,7 +892,7 @@ def match(source: PreparedShape, target: PreparedShape, method: str = "ini-zoomo
             raise ValueError(f"align_full must be one of {', '.join(FULL_ALIGNMENTS)}, not '{settings.align_full}'")
         if settings.align_race_mask and settings.align_race_mask not in MASK_KINDS:
             raise ValueError(f"race mask must be one of {', '.join(MASK_KINDS)}, not '{settings.align_race_mask}'")
-        rotation, t_align, alignment, proxy_record, by_fast = source_rotation, 0.0, None, {}, None
+        rotation, t_align, alignment, proxy_record, by_fast, pool_record = source_rotation, 0.0, None, {}, None, {}
         if settings.align == "refine":
             # the orientation given is the start: no candidates, no race, and no turn check, which
             # could turn the source 180 degrees; the polish and the search refine it
@@ -892,13 +927,19 @@ def match(source: PreparedShape, target: PreparedShape, method: str = "ini-zoomo
             if method == "diffumatch" and settings.align_probe_steps > 0:
                 from .align import probe_rotation
 
+                pooled = settings.align_full == "pooled"
+                probe_share = POOL_PROBE_SHARE if pooled else 0.1
+
                 def probe_progress(i, n):
                     if progress:
-                        progress(f"aligning, candidate {i}/{n}", 0.1 * i / n)
+                        progress(f"aligning, candidate {i}/{n}", probe_share * i / n)
 
                 alignment = probe_rotation(source, target, prior, settings, settings.align_probe_steps,
                                            probe_progress, should_cancel, race_ratio=settings.align_race_ratio)
                 rotation = alignment.rotation
+                if pooled:
+                    pool_record = _pool_fast_rotation(alignment, source, target, settings, prior, progress,
+                                                      should_cancel)
             else:
                 # the cheap maps that rank the candidates use the resolvent mask whatever the method's:
                 # on the first 18 rotated FAUST_r pairs the distilled mask's put a wrong rotation
@@ -913,7 +954,7 @@ def match(source: PreparedShape, target: PreparedShape, method: str = "ini-zoomo
         out = _run_and_race(source, target, method, settings, prior, rotation, alignment, progress, should_cancel)
         if rotation is not None:
             out.timings["align"] = t_align
-        out.align_proxy = proxy_record
+        out.align_proxy, out.align_pool = proxy_record, pool_record
         if by_fast is not None:  # the alignment's records are the fast mode's, a race of whole runs its own
             out.align_full_race, out.align_full_race_winner = out.align_race, out.align_race_winner
             for key in ("align_race", "align_race_winner", "align_polish", "align_polish_kept", "align_turn",

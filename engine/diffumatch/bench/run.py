@@ -257,6 +257,12 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
                                             "orientation": round(r["orientation"], 4),
                                             "error_x100": error_x100(r["p2p"])} for r in corr.align_full_race],
                        "align_full_race_winner": corr.align_full_race_winner} if corr.align_full_race else {}),
+                   # align_full "pooled": the fast mode's rotation, its angle to the probes' and whether it raced
+                   **({"align_pool": {"degrees": round(corr.align_pool["degrees"], 2),
+                                      "race_index": corr.align_pool["race_index"],
+                                      "error_deg": round(alignment_error_deg(corr.align_pool["rotation"], S, T,
+                                                                             vts_s, vts_t), 2)}}
+                      if corr.align_pool else {}),
                    # the alignment on coarse copies (MatchSettings.align_proxy): its runs' maps live there
                    **({"align_proxy": corr.align_proxy} if corr.align_proxy else {}),
                    **probe,
@@ -302,6 +308,12 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
     if full_raced:  # the full mode aligned by the fast mode: pairs whose close rivals got whole runs too
         summary["align_full_raced_pairs"] = len(full_raced)
         summary["align_full_race_changed_pairs"] = int(sum(r["align_full_race_winner"] != 0 for r in full_raced))
+    pooled = [r["align_pool"] for r in records if "align_pool" in r]
+    if pooled:  # align_full "pooled": how often the fast mode's rotation raced, and won
+        winners = [r.get("align_race_winner", 0) for r in records if "align_pool" in r]
+        summary["align_pool_raced_pairs"] = int(sum(p["race_index"] >= 0 for p in pooled))
+        summary["align_pool_won_pairs"] = int(sum(p["race_index"] >= 0 and w == p["race_index"]
+                                                  for p, w in zip(pooled, winners)))
     polished = [r for r in records if "align_polish" in r]
     if polished:  # with alignment: polish runs per pair, and pairs whose kept rotation it changed
         summary["align_polish_runs_per_pair"] = float(np.mean([len(r["align_polish"]) - 1 for r in polished]))
