@@ -168,13 +168,15 @@ def test_full_mode_match_races_the_runner_up(small_creature):
     src, tgt, R = _rotated_elongated_pair(small_creature)
     zs = ZeroShotSettings(iterations=2, net=FeatureNetSettings(k_eig=60))
     stages = []
-    out = match(src, tgt, "diffumatch", MatchSettings(zero_shot=zs, align="auto", align_race_ratio=np.inf),
+    out = match(src, tgt, "diffumatch",
+                MatchSettings(zero_shot=zs, align="auto", align_full="probes", align_race_ratio=np.inf),
                 progress=lambda s, fr: stages.append((s, fr)))
     assert len(out.align_race) == 2 and "align_race" in out.timings  # the winner's run and one runner-up
     assert any(s.startswith("runner-up orientation: optimising") for s, _ in stages)
     fractions = [fr for s, fr in stages if s.startswith(("optimising", "runner-up"))]
     assert fractions == sorted(fractions)  # the two runs share the bar
-    off = match(src, tgt, "diffumatch", MatchSettings(zero_shot=zs, align="auto", align_race_ratio=0.0))
+    off = match(src, tgt, "diffumatch", MatchSettings(zero_shot=zs, align="auto", align_full="probes",
+                                                      align_race_ratio=0.0))
     assert off.align_race == []
 
 
@@ -185,16 +187,16 @@ def test_full_mode_polish_reruns_from_the_refit_and_keeps_the_kept_runs_map(smal
 
     src, tgt, R = _rotated_elongated_pair(small_creature)
     zs = ZeroShotSettings(iterations=2, net=FeatureNetSettings(k_eig=60))
-    settings = MatchSettings(zero_shot=zs, align="auto", align_race_ratio=0.0, align_polish_full=2,
-                             align_polish_full_min_deg=0.0)  # every refit turns by more: both rounds run
+    settings = MatchSettings(zero_shot=zs, align="auto", align_full="probes", align_race_ratio=0.0,
+                             align_polish_full=2, align_polish_full_min_deg=0.0)  # every refit turns by more: both rounds run
     stages = []
     out = match(src, tgt, "diffumatch", settings, progress=lambda s, fr: stages.append((s, fr)))
     assert len(out.align_polish) == 3 and "align_polish" in out.timings
     assert all(r["p2p"].shape == (tgt.n_verts,) for r in out.align_polish)  # each run's map, for the bench
     assert np.array_equal(out.align_polish[out.align_polish_kept]["p2p"], out.p2p)
     # the first run's own map, not the kept one: the method from the first rotation gives it
-    first = match(src, tgt, "diffumatch", MatchSettings(zero_shot=zs, align="auto", align_race_ratio=0.0,
-                                                        align_polish_full=0))
+    first = match(src, tgt, "diffumatch", MatchSettings(zero_shot=zs, align="auto", align_full="probes",
+                                                        align_race_ratio=0.0, align_polish_full=0))
     assert np.array_equal(out.align_polish[0]["p2p"], first.p2p)
     assert {s for s, _ in stages if s.startswith("polishing the rotation: ")}  # the polish runs are whole runs
     fractions = [fr for _, fr in stages]
@@ -271,8 +273,8 @@ def test_pooled_full_mode_alignment_races_the_fast_modes_rotation_against_the_pr
 
     src, tgt, R = _rotated_elongated_pair(small_creature)
     zs = ZeroShotSettings(iterations=2, net=FeatureNetSettings(k_eig=60))
-    base = dict(zero_shot=zs, align="auto", align_search=0, align_polish=0, align_polish_full=0)
-    probes = match(src, tgt, "diffumatch", MatchSettings(**base))
+    base = dict(zero_shot=zs, align="auto", align_search=0, align_polish=0, align_polish_full=0, align_probe_steps=2)
+    probes = match(src, tgt, "diffumatch", MatchSettings(**base, align_full="probes"))
     fast = match(src, tgt, FAST_ALIGN_METHOD, MatchSettings(**base, mirror_check=False))
     # the fast mode's rotation always joins: its whole run is the race's last, judged with the probes' runs
     stages = []

@@ -192,7 +192,8 @@ def test_service_full_mode_takes_the_job_iterations(tmp_path):
 
 def test_service_full_mode_aligns_by_probe_runs_when_asked(tmp_path):
     pytest.importorskip("safetensors")
-    job, _, tgt = write_job(str(tmp_path), mode="full", iterations=2, align="auto", arap={"enabled": False})
+    job, _, tgt = write_job(str(tmp_path), mode="full", iterations=2, align="auto", align_full="probes",
+                            arap={"enabled": False})
     r, lines = run_service(job, timeout=300)
     assert r.returncode == 0, r.stdout + r.stderr
     stages = [ln["stage"] for ln in lines if "stage" in ln]
@@ -215,6 +216,19 @@ def test_service_full_mode_aligns_by_the_fast_mode_when_asked(tmp_path):
     job, _, _ = write_job(str(tmp_path), mode="full", align="auto", align_full="quick")
     r, lines = run_service(job)
     assert r.returncode == 2 and "align_full" in lines[-1]["error"] and lines[-1]["kind"] == "bad_input"
+
+
+def test_service_full_mode_pools_both_alignments_when_asked(tmp_path):
+    pytest.importorskip("safetensors")
+    job, _, tgt = write_job(str(tmp_path), mode="full", iterations=2, align="auto", align_full="pooled",
+                            arap={"enabled": False})
+    r, lines = run_service(job, timeout=600)
+    assert r.returncode == 0, r.stdout + r.stderr
+    stages = [ln["stage"] for ln in lines if "stage" in ln]
+    trials = [k for k, s in enumerate(stages) if s.startswith("Matching: aligning, candidate")]
+    by_fast = [k for k, s in enumerate(stages) if s.startswith("Matching: aligning by the fast mode")]
+    assert trials and by_fast and max(trials) < min(by_fast)  # the trial runs, then the fast mode's alignment
+    assert np.load(tmp_path / "result.npz", allow_pickle=False)["p2p"].shape == (len(tgt["verts"]),)
 
 
 def test_service_runs_a_named_prior_and_refuses_an_unknown_one(tmp_path):

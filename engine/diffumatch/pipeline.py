@@ -57,11 +57,12 @@ class MatchSettings:
     align: str = "none"            # "auto": estimate a rigid source rotation first (align.py); "refine": keep the
     # source's orientation as given (or the caller's source_rotation) and only refine it: the polish refits and
     # the search's small turns, no principal-axis candidates and no 180-degree turn checks (ALIGN_MODES)
-    align_full: str = "probes"     # full mode with align "auto": "probes" chooses the rotation by probe runs of the
+    align_full: str = "pooled"     # full mode with align "auto": "probes" chooses the rotation by probe runs of the
     # optimiser and races whole runs; "fast" takes the whole alignment of the fast mode (learned mask) and runs the
     # optimiser once from its rotation (_align_by_fast_mode; FULL_ALIGNMENTS); "pooled" runs both: the probes, then
     # the fast mode's alignment, whose rotation joins the probes' race of whole runs where it is over
-    # align_full_pool_deg from every rotation raced (_pool_fast_rotation)
+    # align_full_pool_deg from every rotation raced (_pool_fast_rotation). "pooled", the default: rotated TOSCA_r,
+    # first 40, 3.02 against 3.75 for the probes (docs/BENCHMARKS.md, "Both alignments pooled")
     align_full_pool_deg: float = 30.0  # with align_full "pooled": how far the fast mode's rotation must be from each
     # of the probes' raced rotations to get a whole run of its own
     align_full_race_gap: float = 0.01  # with align_full "fast", > 0: a map of the fast mode's race at least

@@ -16,8 +16,9 @@ Job file (JSON; paths relative to the job file's folder)::
      "iterations": 50,                    # full mode: zero-shot optimisation steps (optional)
      "align": "auto" | "refine" | "none", # rigid pre-alignment of the source (optional, default none;
                                           # pipeline.ALIGN_MODES)
-     "align_full": "probes" | "fast",     # full mode with align "auto": trial runs of the optimiser, or the
-                                          # fast mode's alignment then one run (optional, default probes;
+     "align_full": "probes" | "fast" | "pooled",  # full mode with align "auto": trial runs of the
+                                          # optimiser, the fast mode's alignment then one run, or both with
+                                          # their rotations raced (optional, default pooled;
                                           # pipeline.FULL_ALIGNMENTS)
      "mirror_check": true,                # replace a mirrored map (optional, default true)
      "prior": "people-animals",           # a shipped prior's name (optional, default

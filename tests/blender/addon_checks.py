@@ -303,6 +303,9 @@ def learned_mask_mode():
     with open(os.path.join(last_job(), "job.json")) as fh:
         job = json.load(fh)
     assert job["mode"] == "learned" and job["align_full"] == "fast"  # passed on; only the full mode reads it
+    assert run(mode="learned", method="", transfer_uv=True, align="NONE", align_full="POOLED") == {"FINISHED"}
+    with open(os.path.join(last_job(), "job.json")) as fh:
+        assert json.load(fh)["align_full"] == "pooled"
     assert "DiffuMatch_UV" in tgt.data.uv_layers
     return "ini-zoomout-diffmask"
 
