@@ -187,8 +187,9 @@ def test_full_mode_polish_reruns_from_the_refit_and_keeps_the_kept_runs_map(smal
 
     src, tgt, R = _rotated_elongated_pair(small_creature)
     zs = ZeroShotSettings(iterations=2, net=FeatureNetSettings(k_eig=60))
+    # every refit turns by more than 0 degrees: both rounds run
     settings = MatchSettings(zero_shot=zs, align="auto", align_full="probes", align_race_ratio=0.0,
-                             align_polish_full=2, align_polish_full_min_deg=0.0)  # every refit turns by more: both rounds run
+                             align_polish_full=2, align_polish_full_min_deg=0.0)
     stages = []
     out = match(src, tgt, "diffumatch", settings, progress=lambda s, fr: stages.append((s, fr)))
     assert len(out.align_polish) == 3 and "align_polish" in out.timings

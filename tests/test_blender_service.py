@@ -190,45 +190,41 @@ def test_service_full_mode_takes_the_job_iterations(tmp_path):
     assert np.load(tmp_path / "result.npz", allow_pickle=False)["p2p"].shape == (len(tgt["verts"]),)
 
 
-def test_service_full_mode_aligns_by_probe_runs_when_asked(tmp_path):
+def _aligned_full_mode_stages(tmp_path, align_full: str) -> list:
+    """A two-step full-mode job with ``align`` "auto" and ``align_full``: its progress stages,
+    after checking that it succeeded and wrote one source vertex per target vertex."""
     pytest.importorskip("safetensors")
-    job, _, tgt = write_job(str(tmp_path), mode="full", iterations=2, align="auto", align_full="probes",
+    job, _, tgt = write_job(str(tmp_path), mode="full", iterations=2, align="auto", align_full=align_full,
                             arap={"enabled": False})
-    r, lines = run_service(job, timeout=300)
+    r, lines = run_service(job, timeout=600)
     assert r.returncode == 0, r.stdout + r.stderr
-    stages = [ln["stage"] for ln in lines if "stage" in ln]
+    assert np.load(tmp_path / "result.npz", allow_pickle=False)["p2p"].shape == (len(tgt["verts"]),)
+    return [ln["stage"] for ln in lines if "stage" in ln]
+
+
+def test_service_full_mode_aligns_by_probe_runs_when_asked(tmp_path):
+    stages = _aligned_full_mode_stages(tmp_path, "probes")
     assert any(s.startswith("Matching: aligning, candidate") for s in stages)
+    assert not any(s.startswith("Matching: aligning by the fast mode") for s in stages)
     job, _, _ = write_job(str(tmp_path), mode="full", align="sideways")
     r, lines = run_service(job)
     assert r.returncode == 2 and "align" in lines[-1]["error"] and lines[-1]["kind"] == "bad_input"
 
 
 def test_service_full_mode_aligns_by_the_fast_mode_when_asked(tmp_path):
-    pytest.importorskip("safetensors")
-    job, _, tgt = write_job(str(tmp_path), mode="full", iterations=2, align="auto", align_full="fast",
-                            arap={"enabled": False})
-    r, lines = run_service(job, timeout=300)
-    assert r.returncode == 0, r.stdout + r.stderr
-    stages = [ln["stage"] for ln in lines if "stage" in ln]
+    stages = _aligned_full_mode_stages(tmp_path, "fast")
     assert any(s.startswith("Matching: aligning by the fast mode") for s in stages)
     assert not any(s.startswith("Matching: aligning, candidate") for s in stages)  # no trial runs
-    assert np.load(tmp_path / "result.npz", allow_pickle=False)["p2p"].shape == (len(tgt["verts"]),)
     job, _, _ = write_job(str(tmp_path), mode="full", align="auto", align_full="quick")
     r, lines = run_service(job)
     assert r.returncode == 2 and "align_full" in lines[-1]["error"] and lines[-1]["kind"] == "bad_input"
 
 
-def test_service_full_mode_pools_both_alignments_when_asked(tmp_path):
-    pytest.importorskip("safetensors")
-    job, _, tgt = write_job(str(tmp_path), mode="full", iterations=2, align="auto", align_full="pooled",
-                            arap={"enabled": False})
-    r, lines = run_service(job, timeout=600)
-    assert r.returncode == 0, r.stdout + r.stderr
-    stages = [ln["stage"] for ln in lines if "stage" in ln]
+def test_service_full_mode_pools_both_alignments_by_default(tmp_path):
+    stages = _aligned_full_mode_stages(tmp_path, "")  # "": the job leaves it to the engine's default
     trials = [k for k, s in enumerate(stages) if s.startswith("Matching: aligning, candidate")]
     by_fast = [k for k, s in enumerate(stages) if s.startswith("Matching: aligning by the fast mode")]
     assert trials and by_fast and max(trials) < min(by_fast)  # the trial runs, then the fast mode's alignment
-    assert np.load(tmp_path / "result.npz", allow_pickle=False)["p2p"].shape == (len(tgt["verts"]),)
 
 
 def test_service_runs_a_named_prior_and_refuses_an_unknown_one(tmp_path):

@@ -61,8 +61,9 @@ class MatchSettings:
     # optimiser and races whole runs; "fast" takes the whole alignment of the fast mode (learned mask) and runs the
     # optimiser once from its rotation (_align_by_fast_mode; FULL_ALIGNMENTS); "pooled" runs both: the probes, then
     # the fast mode's alignment, whose rotation joins the probes' race of whole runs where it is over
-    # align_full_pool_deg from every rotation raced (_pool_fast_rotation). "pooled", the default: rotated TOSCA_r,
-    # first 40, 3.02 against 3.75 for the probes (docs/BENCHMARKS.md, "Both alignments pooled")
+    # align_full_pool_deg from every rotation raced (_pool_fast_rotation). "pooled", the default: rotated TOSCA_r and
+    # FAUST_r, first 40, 3.02 and 1.60 against 3.75 and 1.61 for the probes (docs/BENCHMARKS.md, "Both alignments
+    # pooled")
     align_full_pool_deg: float = 30.0  # with align_full "pooled": how far the fast mode's rotation must be from each
     # of the probes' raced rotations to get a whole run of its own
     align_full_race_gap: float = 0.01  # with align_full "fast", > 0: a map of the fast mode's race at least
@@ -842,7 +843,8 @@ def _pool_fast_rotation(alignment, source: PreparedShape, target: PreparedShape,
     Each alignment fails on pairs the other gets right: on the first 40 rotated TOSCA_r pairs
     the probes keep a head/tail swap of cat2 -> cat3 that the fast mode's alignment does not,
     and the fast mode's fails on cat1 -> cat2, which the probes get (docs/BENCHMARKS.md, "The
-    probes on this machine"). Returns the :attr:`Correspondence.align_pool` record.
+    probes on this machine"). Pooled, the race keeps the right run on both (3.02 for the 40
+    against 3.75; "Both alignments pooled"). Returns the :attr:`Correspondence.align_pool` record.
     """
     from .align import rotation_angle_deg
 
