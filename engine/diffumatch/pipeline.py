@@ -789,7 +789,8 @@ def _align_on_proxies(source: PreparedShape, target: PreparedShape, method: str,
 FAST_ALIGN_SHARE = 0.3  # full mode aligned by the fast mode: the alignment's share of the progress bar
 FAST_ALIGN_METHOD = "ini-zoomout-diffmask"  # the fast mode whose alignment the full mode takes
 POOL_PROBE_SHARE = 0.07  # align_full "pooled": the probes' share of the progress bar; the fast alignment's is the
-# rest of the alignment's 0.1 (the probes take about 3x as long on TOSCA_r)
+# rest of the alignment's 0.1. A rough split: on rotated TOSCA_r the probes' median alignment took 41.48 s and the
+# pooled one 48.85 s, so the fast alignment's part is smaller still (docs/BENCHMARKS.md, "Both alignments pooled")
 
 
 def _align_by_fast_mode(source: PreparedShape, target: PreparedShape, settings: MatchSettings, prior,

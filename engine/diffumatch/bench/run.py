@@ -308,12 +308,10 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
     if full_raced:  # the full mode aligned by the fast mode: pairs whose close rivals got whole runs too
         summary["align_full_raced_pairs"] = len(full_raced)
         summary["align_full_race_changed_pairs"] = int(sum(r["align_full_race_winner"] != 0 for r in full_raced))
-    pooled = [r["align_pool"] for r in records if "align_pool" in r]
+    pooled = [(r["align_pool"]["race_index"], r.get("align_race_winner", 0)) for r in records if "align_pool" in r]
     if pooled:  # align_full "pooled": how often the fast mode's rotation raced, and won
-        winners = [r.get("align_race_winner", 0) for r in records if "align_pool" in r]
-        summary["align_pool_raced_pairs"] = int(sum(p["race_index"] >= 0 for p in pooled))
-        summary["align_pool_won_pairs"] = int(sum(p["race_index"] >= 0 and w == p["race_index"]
-                                                  for p, w in zip(pooled, winners)))
+        summary["align_pool_raced_pairs"] = int(sum(k >= 0 for k, _ in pooled))
+        summary["align_pool_won_pairs"] = int(sum(k >= 0 and w == k for k, w in pooled))
     polished = [r for r in records if "align_polish" in r]
     if polished:  # with alignment: polish runs per pair, and pairs whose kept rotation it changed
         summary["align_polish_runs_per_pair"] = float(np.mean([len(r["align_polish"]) - 1 for r in polished]))
