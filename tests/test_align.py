@@ -562,6 +562,23 @@ def test_extremity_misfit_tells_a_rough_right_map_from_a_clean_front_back_swap()
     assert overrule_pick(race, 0, by="extremity", margin=0.01, apart=0.15) == 0  # too near the pick
     with pytest.raises(ValueError, match="lower-is-better"):
         overrule_pick(race, 0, by="coverage", margin=0.01, apart=0.15)
+    # the full mode's race of whole runs: the same judge, each run's distance from the pick measured
+    from types import SimpleNamespace
+    from dataclasses import replace
+    from diffumatch.align import maps_apart
+    from diffumatch.pipeline import MatchSettings, _overrule_whole_run
+
+    def whole_runs():
+        return [{"result": SimpleNamespace(p2p=m), "extremity": values[name]}
+                for name, m in (("swapped", swapped), ("rough", rough))]
+
+    settings = MatchSettings(align_race_extremity_fit=0.1)
+    runs = whole_runs()
+    assert _overrule_whole_run(runs, 0, src, tgt, settings) == 1
+    assert runs[0]["apart"] == 0.0 and np.isclose(runs[1]["apart"], maps_apart(src, tgt, swapped, rough))
+    assert runs[1]["apart"] >= settings.align_race_mixing_apart  # a swap is far from the right map
+    assert _overrule_whole_run(whole_runs(), 0, src, tgt, replace(settings, align_full_extremity_margin=0.05)) == 0
+    assert _overrule_whole_run(whole_runs(), 0, src, tgt, replace(settings, align_race_extremity_fit=0.05)) == 0
 
 
 def test_mixing_tells_an_isometry_from_a_swap_and_a_scramble(small_creature):

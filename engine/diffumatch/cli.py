@@ -23,8 +23,8 @@ def _degrees_list(text: str) -> tuple:
 
 
 # the --align-* options, as settings names
-ALIGN_OPTIONS = ("align_full", "align_full_race_gap", "align_full_pool_deg", "align_race_ratio", "align_race_by",
-                 "align_fast_race_by",
+ALIGN_OPTIONS = ("align_full", "align_full_extremity_margin", "align_full_race_gap", "align_full_pool_deg",
+                 "align_race_ratio", "align_race_by", "align_fast_race_by",
                  "align_race_mixing_margin", "align_race_mixing_step", "align_race_mixing_apart",
                  "align_race_extremity_margin", "align_race_extremity_fit", "align_race_samples", "align_turn_margin",
                  "align_turn_coverage_gap",
@@ -307,6 +307,11 @@ def build_parser() -> argparse.ArgumentParser:
                         help="with --align-full pooled: the fast mode's rotation gets a whole run where it is over D "
                              "degrees from every rotation the probes race (default %g)"
                         % MatchSettings.align_full_pool_deg)
+        sp.add_argument("--align-full-extremity-margin", type=float, default=None, metavar="M",
+                        help="full mode with --align auto: the race of whole runs gives way to a run at least "
+                             "--align-race-mixing-apart from its pick whose extremities land on source parts of "
+                             "their shape better by more than M, its misfit below --align-race-extremity-fit "
+                             "(default %g; 0: off)" % MatchSettings.align_full_extremity_margin)
         sp.add_argument("--align-full-race-gap", type=float, default=None, metavar="G",
                         help="with --align-full fast: a map of the fast mode's race at least --align-race-mixing-apart "
                              "from the kept one's that covers within G of it gets a whole run too, and the final maps "

@@ -66,6 +66,11 @@ class MatchSettings:
     # pooled")
     align_full_pool_deg: float = 30.0  # with align_full "pooled": how far the fast mode's rotation must be from each
     # of the probes' raced rotations to get a whole run of its own
+    align_full_extremity_margin: float = 0.02  # full mode, > 0: the race of whole runs keeps its pick by
+    # align_race_by unless a run at least align_race_mixing_apart from it lands the extremities on their like better
+    # by more than this, its misfit below align_race_extremity_fit (_overrule_whole_run); 0: off. On people a
+    # front/back swap of a whole run can cover as much as the right one (SCAPE_a mesh052 -> mesh059: 0.7206 swapped
+    # against 0.7195), but its extremities land on the wrong side (0.1141 against 0.0456)
     align_full_race_gap: float = 0.01  # with align_full "fast", > 0: a map of the fast mode's race at least
     # align_race_mixing_apart from the kept one's that covers the source within this much of it gets a whole run
     # too, and the final maps race by align_race_by (_fast_rivals); 0: one run
@@ -451,6 +456,8 @@ def _run_and_race(source, target, method, settings: MatchSettings, prior, rotati
         t1, first_timings = time.perf_counter(), out.timings
         winner, race = race_runners_up(out, alignment, run, source, target, by=settings.align_race_by,
                                        mixing_k=(settings.k_final,) * 2 if settings.align_race_by == "mixing" else None)
+        if method == "diffumatch" and settings.align_full_extremity_margin > 0:
+            winner = _overrule_whole_run(race, winner, source, target, settings)
         out, out.rotation = race[winner]["result"], race[winner]["rotation"]
         out.timings = {**first_timings, "align_race": time.perf_counter() - t1}
         _record_race(out, race, winner)
@@ -458,6 +465,30 @@ def _run_and_race(source, target, method, settings: MatchSettings, prior, rotati
         _polish(out, lambda k, R: run(len(runners_up) + k, R), source, target, polish_full,
                 settings.align_polish_full_min_deg, keep_by="coverage")
     return out
+
+
+def _overrule_whole_run(race: list, winner: int, source, target, settings: MatchSettings) -> int:
+    """The full mode's race of whole runs: its pick ``winner`` after the extremity judge
+    (:func:`~diffumatch.align.overrule_pick` with ``settings.align_full_extremity_margin``,
+    ``align_race_extremity_fit`` and ``align_race_mixing_apart``). Each run of ``race`` gets its
+    ``apart``, its map's distance from the pick's (:func:`~diffumatch.align.maps_apart`).
+
+    Coverage keeps the right run over a swap on most pairs, but a whole run from a person's
+    front/back swap can cover the source as much: rotated SCAPE_a, first 40, the probes kept a
+    swap of mesh052 -> mesh059 by 0.0011 of coverage, and its extremity misfit was 0.1141
+    against 0.0456 for the right run. On people the right runs' misfits were 0.04-0.07, the
+    swaps' 0.09-0.14. The judge is blind on cats (TOSCA_r misfits of 0.1-1.1 for right and
+    swapped runs alike), hence the bound on the overruling run's own misfit; replayed on the
+    whole-run races of the rotated TOSCA_r and FAUST_r rows (first 40), it changes no pick
+    (docs/BENCHMARKS.md, "The extremities judge the whole runs").
+    """
+    from .align import maps_apart, overrule_pick
+
+    kept = race[winner]["result"].p2p
+    for r in race:
+        r["apart"] = maps_apart(source, target, kept, r["result"].p2p)
+    return overrule_pick(race, winner, by="extremity", margin=settings.align_full_extremity_margin,
+                         apart=settings.align_race_mixing_apart, below=settings.align_race_extremity_fit)
 
 
 def _adopt(out: Correspondence, result: Correspondence, rotation: np.ndarray) -> None:
