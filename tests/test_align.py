@@ -288,6 +288,8 @@ def test_pooled_full_mode_alignment_races_the_fast_modes_rotation_against_the_pr
                           else probes.align_race[0]["p2p"])  # the probes' winner runs first
     coverages = [r["coverage"] for r in out.align_race]
     assert out.align_race_winner == int(np.argmax(coverages))
+    # the extremity judge saw the whole runs (their distances from the pick) and did not overrule
+    assert out.align_race[out.align_race_winner]["apart"] == 0.0 and all("apart" in r for r in out.align_race)
     again = match(src, tgt, "diffumatch", MatchSettings(zero_shot=zs),
                   source_rotation=out.align_race[-1]["rotation"])
     assert np.array_equal(again.p2p, out.align_race[-1]["p2p"])  # a whole run from the fast mode's rotation

@@ -70,7 +70,8 @@ class MatchSettings:
     # align_race_by unless a run at least align_race_mixing_apart from it lands the extremities on their like better
     # by more than this, its misfit below align_race_extremity_fit (_overrule_whole_run); 0: off. On people a
     # front/back swap of a whole run can cover as much as the right one (SCAPE_a mesh052 -> mesh059: 0.7206 swapped
-    # against 0.7195), but its extremities land on the wrong side (0.1141 against 0.0456)
+    # against 0.7195), but its extremities land on the wrong side (0.1141 against 0.0456); rotated SCAPE_a, first
+    # 40: 5.53 against 7.43, TOSCA_r and FAUST_r unchanged (docs/BENCHMARKS.md, "SCAPE_a pooled, and the ...")
     align_full_race_gap: float = 0.01  # with align_full "fast", > 0: a map of the fast mode's race at least
     # align_race_mixing_apart from the kept one's that covers the source within this much of it gets a whole run
     # too, and the final maps race by align_race_by (_fast_rivals); 0: one run
@@ -476,11 +477,13 @@ def _overrule_whole_run(race: list, winner: int, source, target, settings: Match
     Coverage keeps the right run over a swap on most pairs, but a whole run from a person's
     front/back swap can cover the source as much: rotated SCAPE_a, first 40, the probes kept a
     swap of mesh052 -> mesh059 by 0.0011 of coverage, and its extremity misfit was 0.1141
-    against 0.0456 for the right run. On people the right runs' misfits were 0.04-0.07, the
-    swaps' 0.09-0.14. The judge is blind on cats (TOSCA_r misfits of 0.1-1.1 for right and
-    swapped runs alike), hence the bound on the overruling run's own misfit; replayed on the
-    whole-run races of the rotated TOSCA_r and FAUST_r rows (first 40), it changes no pick
-    (docs/BENCHMARKS.md, "The extremities judge the whole runs").
+    against 0.0456 for the right run. There the right whole runs' misfits were 0.043-0.071,
+    the failed ones' 0.048-0.152 (medians 0.053 and 0.081), hence the margin. The judge is
+    blind on cats (TOSCA_r misfits of 0.09-1.12 for right and swapped runs alike), hence the
+    bound on the overruling run's own misfit. Rotated SCAPE_a, first 40: 5.53 against 7.43;
+    replayed on the whole-run races of the rotated TOSCA_r and FAUST_r rows (first 40), it
+    changes no pick (docs/BENCHMARKS.md, "SCAPE_a pooled, and the extremities judge the whole
+    runs").
     """
     from .align import maps_apart, overrule_pick
 
