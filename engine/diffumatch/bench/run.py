@@ -9,7 +9,7 @@ import time
 
 import numpy as np
 
-from ..align import MIRROR_THRESHOLD, best_judged
+from ..align import MIRROR_THRESHOLD
 from ..pipeline import MODE_ALIASES, NEEDS_PRIOR, MatchSettings, match, p2p_on_input_meshes
 from ..spectral import prepare_file
 from .datasets import Dataset, make_pairs
@@ -305,9 +305,10 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
         summary["align_raced_pairs"] = len(races)
         summary["align_race_changed_pairs"] = int(sum(r.get("align_race_winner", 0) != 0 for r in races))
         if MODE_ALIASES.get(method, method) == "diffumatch" and settings.align_full != "fast":
-            # whole runs: pairs whose kept run is not the race criterion's pick (the extremity overrule)
+            # whole runs: pairs whose kept run is not the race criterion's pick (the extremity overrule); the
+            # pick is at distance 0 from itself, an overruling run at least align_race_mixing_apart from it
             summary["align_race_overruled_pairs"] = int(sum(
-                r["align_race_winner"] != best_judged(r["align_race"], settings.align_race_by) for r in races))
+                r["align_race"][r["align_race_winner"]].get("apart", 0.0) > 0.0 for r in races))
     full_raced = [r for r in records if "align_full_race" in r]
     if full_raced:  # the full mode aligned by the fast mode: pairs whose close rivals got whole runs too
         summary["align_full_raced_pairs"] = len(full_raced)
