@@ -6,7 +6,7 @@ from scipy.spatial.transform import Rotation
 from diffumatch import prepare_shape
 from diffumatch.align import (candidate_rotations, estimate_rotation, map_rigidity, orientation_score,
                               plausible_rotations, polish_rotation, probe_rotation, procrustes_rotation,
-                              robust_rotation)
+                              robust_rotation, wide_rotations)
 
 
 def _angle_deg(A, B):
@@ -129,6 +129,39 @@ def test_plausible_candidates_keep_the_long_axis(small_creature):
     axis = lambda s: np.linalg.eigh(np.cov(s.verts.T))[1][:, -1]  # noqa: E731  longest axis
     for Q in cands:  # each maps the source's long axis onto the target's (up to sign)
         assert abs(abs(axis(tgt) @ (Q @ axis(src))) - 1.0) < 1e-2
+
+
+def test_wide_candidates_hold_a_swap_of_the_short_axes(small_creature):
+    # the target's width and depth trade extents (as arms held forward do): the plausible
+    # candidates keep the axes' order and miss the truth by a quarter turn, the wide ones hold it
+    v, f = small_creature
+    R = Rotation.from_euler("xyz", [50, -120, 25], degrees=True).as_matrix()
+    src = prepare_shape(v * [2.0, 1.0, 0.6], f, k=30)
+    tgt = prepare_shape((v * [2.0, 0.6, 1.0]) @ R.T, f, k=30)
+    truth = procrustes_rotation(src.verts, tgt.verts, np.ones(len(v)))
+    plausible, wide = plausible_rotations(src, tgt), wide_rotations(src, tgt)
+    assert len(plausible) == 4 and len(wide) == 8
+    assert all(np.allclose(P, Q) for P, Q in zip(plausible, wide))  # the plausible ones first, in order
+    assert min(_angle_deg(Q, truth) for Q in plausible) > 60.0
+    assert min(_angle_deg(Q, truth) for Q in wide) < 15.0
+    al = estimate_rotation(src, tgt, candidates="wide")
+    assert _angle_deg(al.rotation, truth) < 15.0
+    with pytest.raises(ValueError, match="candidate set"):
+        estimate_rotation(src, tgt, candidates="all")
+
+
+def test_wide_candidates_add_half_turns_where_the_short_axes_are_alike():
+    from diffumatch.demo import icosphere
+
+    d, f = icosphere(3)
+    R = Rotation.from_euler("xyz", [50, -120, 25], degrees=True).as_matrix()
+    src, tgt = prepare_shape(d * [2.0, 1.0, 1.1], f, k=30), prepare_shape((d * [2.0, 1.0, 1.1]) @ R.T, f, k=30)
+    plausible, wide = plausible_rotations(src, tgt), wide_rotations(src, tgt)
+    assert len(plausible) == 8 and len(wide) == 16
+    for Q in wide:
+        assert np.allclose(Q @ Q.T, np.eye(3), atol=1e-9) and np.isclose(np.linalg.det(Q), 1.0)
+    # the 16 are eighth turns about the long axis, up and down: no two closer than 45 degrees
+    assert min(_angle_deg(A, B) for i, A in enumerate(wide) for B in wide[i + 1:]) == pytest.approx(45.0)
 
 
 def test_probe_runs_pick_the_rotation_of_a_rotated_copy(small_creature):
@@ -1041,3 +1074,26 @@ def test_biharmonic_embedding_skips_the_constant_modes_of_loose_parts(small_crea
     two = prepare_shape(np.concatenate([v, v + 5.0]), np.concatenate([f, f + len(v)]), k=40)
     emb = biharmonic_embedding(two)
     assert np.isfinite(emb).all() and emb.shape == (2 * len(v), 38)
+
+
+def test_candidate_bench_on_real_pairs(tmp_path):
+    """bench-candidates on two rotated FAUST_r pairs (skips without the data): the wide set and the
+    24 hold the plausible one, so they come at least as near the truth (the wide set's half turns
+    are not among the 24), and the table and JSON are written."""
+    import json
+
+    from conftest import data_dir
+    from diffumatch.bench.candidates_bench import run_candidates_bench
+
+    summary = run_candidates_bench(data_dir("FAUST_r"), rotate_target=0, limit=2, cache_dir=str(tmp_path / "cache"),
+                                   docs=str(tmp_path / "docs"), command="test", log=lambda *a: None)
+    assert summary["n_pairs"] == 2
+    for rec in summary["pairs"]:
+        p, w, a = rec["plausible"], rec["wide"], rec["all 24"]
+        assert p["n"] <= w["n"] <= a["n"] == 24
+        assert max(a["nearest_deg"], w["nearest_deg"]) <= p["nearest_deg"]
+        assert a["nearest_deg"] < 30.0  # a pose change tilts the axes, it does not turn the body
+    saved = json.loads((tmp_path / "docs" / "bench" / "FAUST_r__align-candidates-rotated-limit2.json").read_text())
+    assert saved["sets"] == summary["sets"]
+    table = (tmp_path / "docs" / "BENCHMARKS.md").read_text()
+    assert table.count("| FAUST_r | unordered | 2 |") == 3

@@ -8,7 +8,9 @@ the source such that ``R @ x_source`` is expressed in the target's frame:
    the target's (axis permutations x sign flips with det = +1, 24 in all), keeping
    only the plausible ones (:func:`plausible_rotations`: axes of clearly different
    extent stay in order, so a standing figure's height axis maps to the target's;
-   4 or 8 of the 24 for figures and animals, all 24 for a near-isotropic blob);
+   4 or 8 of the 24 for figures and animals, all 24 for a near-isotropic blob; with
+   ``candidates="wide"`` also the swap of the two shorter axes and, where those are alike,
+   the eighth turns about the longest, :func:`wide_rotations`);
 2. each candidate gets a cheap map (small random DiffusionNet fed the rotated XYZ, the
    resolvent-masked 30x30 solve, ZoomOut 30->40, in :func:`estimate_rotation` on 1000
    farthest-point target samples only) and is scored by that map's metric
@@ -145,6 +147,47 @@ def plausible_rotations(source: PreparedShape, target: PreparedShape, ratio: flo
     for n, perm in enumerate(itertools.permutations(range(3))):
         if all(i == p or similar(i, p) for i, p in enumerate(perm)):
             out.extend(cands[4 * n:4 * n + 4])
+    return out
+
+
+CANDIDATE_SETS = ("plausible", "wide")  # what estimate_rotation's cheap maps rank first
+
+
+def wide_rotations(source: PreparedShape, target: PreparedShape, ratio: float = 1.5) -> list[np.ndarray]:
+    """The plausible candidates (:func:`plausible_rotations`) and two kinds that a pose makes
+    likely but the principal axes miss, for the cheap maps to rank.
+
+    - The swap of the two shorter axes while the longest keeps its place: arms held forward
+      or a bent body reorder a figure's width and depth. On rotated SCAPE_a 25 of the 190
+      pairs have their only candidate within 30 degrees of the truth among these swaps.
+    - Where the two shorter axes are alike on either shape (``ratio`` as in
+      :func:`plausible_rotations`), their directions are arbitrary as well as their order,
+      so the turns halfway between the quarter turns about the longest axis join (45
+      degrees on from each): 24 of those 190 pairs, 18 of them with mesh055, whose two short
+      axes are alike, have no principal-axis candidate within 30 degrees.
+
+    With both, 180 of the 190 pairs have a candidate within 30 degrees, against 141 with the
+    plausible ones alone.
+
+    Returns the plausible candidates first, in their order, then the others; no repeats.
+    """
+    vs, vt = _principal_frame(source)[0], _principal_frame(target)[0]
+    plausible = plausible_rotations(source, target, ratio)
+    cands = candidate_rotations(source, target)
+    # candidate_rotations lists the axis permutations in itertools order: (0, 1, 2) then (0, 2, 1)
+    keep_long = cands[:8]
+    out = list(plausible)
+
+    def add(R):
+        if not any(np.allclose(R, Q, atol=1e-9) for Q in out):
+            out.append(R)
+
+    for R in keep_long:
+        add(R)
+    if max(vs[1], vs[2]) <= ratio * min(vs[1], vs[2]) or max(vt[1], vt[2]) <= ratio * min(vt[1], vt[2]):
+        half = axis_turn(principal_axes(target)[:, 0], 45.0)
+        for R in keep_long:
+            add(half @ R)
     return out
 
 
@@ -831,7 +874,8 @@ class _CheapScorer:
 def estimate_rotation(source: PreparedShape, target: PreparedShape, *, settings=None, prior=None,
                       mask_kind: str = "resolvent", n_refine: int = 2, refine_rounds: int = 1,
                       expand_above: float = 0.25, should_cancel=None, n_race: int = 1,
-                      cheap_samples: int = 1000, robust_iterations: int = 5) -> Alignment:
+                      cheap_samples: int = 1000, robust_iterations: int = 5,
+                      candidates: str = "plausible") -> Alignment:
     """Choose the source rotation whose cheap map is closest to an isometry (see module doc).
 
     Args:
@@ -854,13 +898,19 @@ def estimate_rotation(source: PreparedShape, target: PreparedShape, *, settings=
             searches are most of the alignment's cost.
         robust_iterations: reweighting rounds of each candidate's rigid refit
             (:func:`robust_rotation`; 0: plain least squares).
+        candidates: the first candidates the cheap maps rank: "plausible"
+            (:func:`plausible_rotations`) or "wide" (:func:`wide_rotations`, which adds the
+            swaps of the two shorter axes and, where those are alike, the half-way turns).
     """
     settings = settings or MatchSettings()
     with _cpu_threads(1, settings.device):  # many small operations: see _cpu_threads
         score = _CheapScorer(source, target, settings, mask_kind, prior,
                              MapDistortion(source, target), should_cancel, n_samples=cheap_samples)
         fit_points, fit_weights = score.fit_points()
-        scored = score.score_candidates(plausible_rotations(source, target), expand_above)
+        if candidates not in CANDIDATE_SETS:
+            raise ValueError(f"unknown candidate set '{candidates}'; choose from {', '.join(CANDIDATE_SETS)}")
+        first = wide_rotations(source, target) if candidates == "wide" else plausible_rotations(source, target)
+        scored = score.score_candidates(first, expand_above)
         refined = []
         for value, p2p, R in sorted(scored, key=lambda c: c[0])[:max(n_refine, n_race)]:
             for _ in range(refine_rounds):  # ICP-like: rigid fit through the candidate's own map

@@ -23,7 +23,7 @@ def _degrees_list(text: str) -> tuple:
 
 
 # the --align-* options, as settings names
-ALIGN_OPTIONS = ("align_full", "align_full_extremity_margin", "align_full_race_gap", "align_full_pool_deg",
+ALIGN_OPTIONS = ("align_candidates", "align_full", "align_full_extremity_margin", "align_full_race_gap", "align_full_pool_deg",
                  "align_race_ratio", "align_race_by", "align_fast_race_by",
                  "align_race_mixing_margin", "align_race_mixing_step", "align_race_mixing_apart",
                  "align_race_extremity_margin", "align_race_extremity_fit", "align_race_samples", "align_turn_margin",
@@ -260,6 +260,20 @@ def cmd_bench_outputs(args) -> int:
     return 0
 
 
+def cmd_bench_candidates(args) -> int:
+    from .bench.candidates_bench import run_candidates_bench
+
+    command = "diffumatch " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    summary = run_candidates_bench(args.data, rotate_target=args.rotate_target, limit=args.limit,
+                                   protocol=args.pairs, cache_dir=args.cache, docs=args.docs or None,
+                                   command=command, log=(lambda *a: None) if args.quiet else print)
+    for name, s in summary["sets"].items():
+        print(f"{summary['dataset']} {name}: {s['mean_candidates']:.1f} candidates per pair, "
+              f"{s['near_pairs']}/{summary['n_pairs']} pairs with one within 30 deg, "
+              f"median nearest {s['median_nearest_deg']:.1f} deg")
+    return 0
+
+
 def cmd_demo_meshes(args) -> int:
     from .demo import write_demo_pair
 
@@ -382,6 +396,12 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--align-race-samples", type=int, default=None, metavar="N",
                         help="fast modes: the race's and polish's ZoomOuts run on N target samples (0: every vertex; "
                              "default %d)" % MatchSettings.align_race_samples)
+        sp.add_argument("--align-candidates", default=None, choices=["plausible", "wide"],
+                        help="fast modes with --align auto (and the full mode's fast-mode alignment): the candidate "
+                             "rotations the cheap maps rank first: "
+                             "plausible (principal axes of clearly different extent keep their order) or wide "
+                             "(also the swap of the two shorter axes, and half-way turns where those are alike; "
+                             "default %s)" % MatchSettings.align_candidates)
         sp.add_argument("--align-search", type=int, default=None, metavar="N",
                         help="fast modes with --align auto: after the race, at most N runs hill-climb the kept "
                              "rotation by turns about the target's axes, keeping the map that covers the most of "
@@ -502,6 +522,18 @@ def build_parser() -> argparse.ArgumentParser:
     bo.add_argument("--parts", default="recon,precise,seams,timings,large",
                     help="comma-separated parts to run: recon, precise, seams, timings, large")
     bo.set_defaults(func=cmd_bench_outputs)
+
+    bc = sub.add_parser("bench-candidates", help="alignment: how near each candidate set comes to the "
+                                                 "ground-truth rotation (no matching); record in BENCHMARKS.md")
+    bc.add_argument("--data", required=True, help="folder in the shared-data layout (with correspondences/)")
+    bc.add_argument("--rotate-target", type=int, default=0, metavar="SEED",
+                    help="the targets' random rotations, as bench --rotate-target SEED (default 0)")
+    bc.add_argument("--pairs", default=None, help="unordered | within-class | FILE of 'source target' lines")
+    bc.add_argument("--limit", type=int, default=None, help="first N pairs in protocol order")
+    bc.add_argument("--docs", default="docs", help="folder of BENCHMARKS.md and bench/*.json ('' to skip)")
+    bc.add_argument("--cache", default=None, help="cache folder (default $DIFFUMATCH_CACHE or ~/.cache/diffumatch)")
+    bc.add_argument("-q", "--quiet", action="store_true", help="no per-pair lines")
+    bc.set_defaults(func=cmd_bench_candidates)
 
     d = sub.add_parser("demo-meshes", help="write the generated, licence-free demo pair as OFF files")
     d.add_argument("out_dir")

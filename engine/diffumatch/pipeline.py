@@ -75,6 +75,10 @@ class MatchSettings:
     align_full_race_gap: float = 0.01  # with align_full "fast", > 0: a map of the fast mode's race at least
     # align_race_mixing_apart from the kept one's that covers the source within this much of it gets a whole run
     # too, and the final maps race by align_race_by (_fast_rivals); 0: one run
+    align_candidates: str = "plausible"  # fast modes, and the full mode's fast-mode alignment (align_full "fast",
+    # "pooled"): the candidate rotations the cheap maps rank first (align.estimate_rotation, align.CANDIDATE_SETS):
+    # "plausible" (principal axes of clearly different extent keep their order) or "wide" (also the swap of the
+    # two shorter axes, and half-way turns where those are alike; align.wide_rotations)
     align_probe_steps: int = 10    # full mode: choose the rotation by short runs of this many steps (0: cheap score)
     align_race_ratio: float = 2.0  # full mode: also run to the end the candidate whose probe came this close (0: off);
     # 2 rather than 1.5: rotated FAUST_r, first 40, 2.57 against 3.81 (docs/BENCHMARKS.md, alignment)
@@ -983,7 +987,7 @@ def match(source: PreparedShape, target: PreparedShape, method: str = "ini-zoomo
                 # on the first 18 rotated FAUST_r pairs the distilled mask's put a wrong rotation
                 # first on 4, the resolvent's on 2 (docs/BENCHMARKS.md, "The race in the fast mode")
                 alignment = estimate_rotation(source, target, settings=settings, mask_kind="resolvent",
-                                              should_cancel=should_cancel,
+                                              should_cancel=should_cancel, candidates=settings.align_candidates,
                                               n_race=1 if method == "diffumatch" else settings.align_fast_race)
                 rotation = alignment.rotation
             t_align = time.perf_counter() - t1
