@@ -898,9 +898,12 @@ def estimate_rotation(source: PreparedShape, target: PreparedShape, *, settings=
             searches are most of the alignment's cost.
         robust_iterations: reweighting rounds of each candidate's rigid refit
             (:func:`robust_rotation`; 0: plain least squares).
-        candidates: the first candidates the cheap maps rank: "plausible"
-            (:func:`plausible_rotations`) or "wide" (:func:`wide_rotations`, which adds the
-            swaps of the two shorter axes and, where those are alike, the half-way turns).
+        candidates: "plausible" (:func:`plausible_rotations`, expanded as ``expand_above``
+            says) or "wide": the cheap maps also rank the others of :func:`wide_rotations`
+            (the swaps of the two shorter axes and, where those are alike, the half-way
+            turns), and the best of those, refined, joins the race as one more runner-up
+            where it is distinct from the kept ones and less distorted than the last of them
+            (with ``n_race`` 1 it replaces the pick if less distorted).
     """
     settings = settings or MatchSettings()
     with _cpu_threads(1, settings.device):  # many small operations: see _cpu_threads
@@ -909,25 +912,41 @@ def estimate_rotation(source: PreparedShape, target: PreparedShape, *, settings=
         fit_points, fit_weights = score.fit_points()
         if candidates not in CANDIDATE_SETS:
             raise ValueError(f"unknown candidate set '{candidates}'; choose from {', '.join(CANDIDATE_SETS)}")
-        first = wide_rotations(source, target) if candidates == "wide" else plausible_rotations(source, target)
-        scored = score.score_candidates(first, expand_above)
-        refined = []
-        for value, p2p, R in sorted(scored, key=lambda c: c[0])[:max(n_refine, n_race)]:
+        plausible = plausible_rotations(source, target)
+        scored = score.score_candidates(plausible, expand_above)
+        extra = []
+        if candidates == "wide":
+            extra = [(*score(R), R) for R in wide_rotations(source, target)[len(plausible):]
+                     if not any(np.allclose(R, Q, atol=1e-9) for _, _, Q in scored)]
+
+        def refit(value, p2p, R):
             for _ in range(refine_rounds):  # ICP-like: rigid fit through the candidate's own map
                 R_new = robust_rotation(source.verts[p2p], fit_points, fit_weights, robust_iterations)
                 value_new, p2p_new = score(R_new)
                 if value_new >= value:
                     break
                 value, p2p, R = value_new, p2p_new, R_new
-            refined.append((value, R))
-        refined.sort(key=lambda c: c[0])
-        distinct = []  # two candidates whose refits meet would race the same orientation twice
-        for value, R in refined:
-            if all(rotation_angle_deg(R, Q) > 30.0 for _, Q in distinct):
-                distinct.append((value, R))
-        refined = distinct
-        return Alignment(refined[0][1], refined[0][0], [v for v, _, _ in scored], len(scored),
-                         [R for _, R in refined[1:max(n_race, 1)]], score.distortion)
+            return value, R
+
+        def far_from(R, kept):  # two candidates whose refits meet would race the same orientation twice
+            return all(rotation_angle_deg(R, Q) > 30.0 for _, Q in kept)
+
+        refined = []
+        for value, R in sorted((refit(*c) for c in sorted(scored, key=lambda c: c[0])[:max(n_refine, n_race)]),
+                               key=lambda c: c[0]):
+            if far_from(R, refined):
+                refined.append((value, R))
+        refined = refined[:max(n_race, 1)]
+        if extra:
+            # the wide set's others add one racer where their best beats the worst kept, and never
+            # push a plausible one out: with the race's places shared, rotated SCAPE_a mesh052 ->
+            # mesh058 lost its right candidate to a wide one whose map was 0.03 from the first's
+            best = refit(*min(extra, key=lambda c: c[0]))
+            if far_from(best[1], refined) and best[0] < refined[-1][0]:
+                refined = sorted(refined + [best], key=lambda c: c[0])
+                refined = refined[:1] if n_race <= 1 else refined
+        return Alignment(refined[0][1], refined[0][0], [v for v, _, _ in scored + extra], len(scored) + len(extra),
+                         [R for _, R in refined[1:]], score.distortion)
 
 
 @contextlib.contextmanager
