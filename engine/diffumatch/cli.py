@@ -23,8 +23,8 @@ def _degrees_list(text: str) -> tuple:
 
 
 # the --align-* options, as settings names
-ALIGN_OPTIONS = ("align_candidates", "align_full", "align_full_extremity_margin", "align_full_race_gap", "align_full_pool_deg",
-                 "align_race_ratio", "align_race_by", "align_fast_race_by",
+ALIGN_OPTIONS = ("align_candidates", "align_full", "align_full_extremity_margin", "align_full_race_gap",
+                 "align_full_pool_deg", "align_race_ratio", "align_race_by", "align_fast_race_by",
                  "align_race_mixing_margin", "align_race_mixing_step", "align_race_mixing_apart",
                  "align_race_extremity_margin", "align_race_extremity_fit", "align_race_samples", "align_turn_margin",
                  "align_turn_coverage_gap",

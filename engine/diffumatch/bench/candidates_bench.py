@@ -2,9 +2,10 @@
 
 No matching runs: for each pair (its target rotated as ``bench --rotate-target`` rotates it) the
 angle from the ground-truth rigid fit (:func:`~diffumatch.bench.run.ground_truth_rotation`) to
-the nearest candidate of each set. A pair whose nearest candidate is far cannot be aligned by
-ranking the candidates, whatever the judge: the refits and the search move a rotation by tens
-of degrees at most.
+the nearest candidate of each set. Where the nearest is far off, the refits through each map and
+the search have to make up the rest, and they turn a rotation by a few tens of degrees; the
+table's 30 degrees is a yardstick, not that limit (rotated FAUST_r has plausible candidates
+within it on 145 of 190 pairs, and its fast mode meets its bound).
 """
 from __future__ import annotations
 
