@@ -130,6 +130,13 @@ def candidate_rotations(source: PreparedShape, target: PreparedShape) -> list[np
     return out
 
 
+def _axes_alike(variances: tuple, i: int, j: int, ratio: float) -> bool:
+    """Whether principal axes i and j have variances within ``ratio`` of each other on either
+    shape (``variances``: the source's and the target's (3,) from :func:`_principal_frame`);
+    then their order, and which way they point, is not to be trusted."""
+    return any(max(w[i], w[j]) <= ratio * min(w[i], w[j]) for w in variances)
+
+
 def plausible_rotations(source: PreparedShape, target: PreparedShape, ratio: float = 1.5) -> list[np.ndarray]:
     """The candidates of :func:`candidate_rotations` that only permute axes of similar extent.
 
@@ -137,15 +144,11 @@ def plausible_rotations(source: PreparedShape, target: PreparedShape, ratio: flo
     on the source or on the target; an axis much longer than the others (a figure's height,
     a quadruped's body length) always maps onto the corresponding target axis.
     """
-    vs, vt = _principal_frame(source)[0], _principal_frame(target)[0]
-
-    def similar(i, j):
-        return max(vs[i], vs[j]) <= ratio * min(vs[i], vs[j]) or max(vt[i], vt[j]) <= ratio * min(vt[i], vt[j])
-
+    variances = (_principal_frame(source)[0], _principal_frame(target)[0])
     out, cands = [], candidate_rotations(source, target)
     # candidate_rotations lists, per axis permutation in this order, its 4 proper sign patterns
     for n, perm in enumerate(itertools.permutations(range(3))):
-        if all(i == p or similar(i, p) for i, p in enumerate(perm)):
+        if all(i == p or _axes_alike(variances, i, p, ratio) for i, p in enumerate(perm)):
             out.extend(cands[4 * n:4 * n + 4])
     return out
 
@@ -171,7 +174,6 @@ def wide_rotations(source: PreparedShape, target: PreparedShape, ratio: float = 
 
     Returns the plausible candidates first, in their order, then the others; no repeats.
     """
-    vs, vt = _principal_frame(source)[0], _principal_frame(target)[0]
     plausible = plausible_rotations(source, target, ratio)
     cands = candidate_rotations(source, target)
     # candidate_rotations lists the axis permutations in itertools order: (0, 1, 2) then (0, 2, 1)
@@ -184,7 +186,7 @@ def wide_rotations(source: PreparedShape, target: PreparedShape, ratio: float = 
 
     for R in keep_long:
         add(R)
-    if max(vs[1], vs[2]) <= ratio * min(vs[1], vs[2]) or max(vt[1], vt[2]) <= ratio * min(vt[1], vt[2]):
+    if _axes_alike((_principal_frame(source)[0], _principal_frame(target)[0]), 1, 2, ratio):
         half = axis_turn(principal_axes(target)[:, 0], 45.0)
         for R in keep_long:
             add(half @ R)

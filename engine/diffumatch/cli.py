@@ -4,11 +4,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import shlex
 import sys
 import time
 
 import numpy as np
+
+from .bench.report import command_line
 
 
 def _degrees_list(text: str) -> tuple:
@@ -161,7 +162,7 @@ def cmd_bench(args) -> int:
                             rotate_max_deg=args.rotate_max_deg,
                             mirror_probe=args.mirror_probe, shard=args.shard)
     summary["method"] = label
-    summary["command"] = "diffumatch " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    summary["command"] = command_line()
     write_json(os.path.join(out, "summary.json"), summary)
     print(f"{summary['dataset']} {label} ({summary['protocol']}, {summary['n_pairs']} pairs): "
           f"mean error x100 = {summary['mean_error_x100']:.2f}, median {summary['median_seconds_per_pair']:.2f} s/pair")
@@ -221,7 +222,7 @@ def cmd_train_prior(args) -> int:
     st = result["stats"]
     print(f"trained {st['n_parameters']} parameters for {st['steps']} steps in {st['seconds']:.0f} s: "
           f"final loss {st['final_train_loss']:.4f}, held-out {st['heldout_loss']:.4f}")
-    command = "diffumatch " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    command = command_line()
     if args.docs:  # resuming a finished run trains nothing and still records it
         from .bench.report import append_prior_training_row
 
@@ -263,7 +264,7 @@ def cmd_bench_outputs(args) -> int:
 def cmd_bench_candidates(args) -> int:
     from .bench.candidates_bench import run_candidates_bench
 
-    command = "diffumatch " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    command = command_line()
     summary = run_candidates_bench(args.data, rotate_target=args.rotate_target, limit=args.limit,
                                    protocol=args.pairs, cache_dir=args.cache, docs=args.docs or None,
                                    command=command, log=(lambda *a: None) if args.quiet else print)

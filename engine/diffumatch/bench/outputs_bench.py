@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import os
-import shlex
 import statistics
 import subprocess
 import sys
@@ -24,7 +23,7 @@ from ..outputs.transfer import (PolygonLayout, seam_stretch_fraction, transfer_u
                                 uv_islands)
 from ..pipeline import match
 from ..spectral import prepare_shape, vertex_normals
-from .report import append_row, git_revision, machine_description, peak_rss_mb, today, write_json
+from .report import append_row, command_line, git_revision, machine_description, peak_rss_mb, today, write_json
 
 RECON_TABLE = ("outputs-recon", "Correspondence outputs: reconstruction in the source pose (issue 4)",
                ["dataset", "map", "guide", "pairs", "mean error / sqrt(area) x100", "flipped faces (mean)",
@@ -420,7 +419,7 @@ def run_outputs_bench(data_dir: str | None, n_pairs: int = 5, docs: str | None =
                       budgets=(10000, 5000), cache_dir: str | None = None, log=print,
                       parts=OUTPUT_PARTS) -> dict:
     """Run the chosen ``parts`` (see :data:`OUTPUT_PARTS`; recon and precise need ``data_dir``)."""
-    command = "diffumatch " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    command = command_line()
     machine, date = machine_description(), today()
     rev = git_revision(os.path.dirname(os.path.abspath(__file__)))
     result = {"machine": machine, "date": date, "git_rev": rev, "command": command,

@@ -3,9 +3,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import shlex
 import statistics
-import sys
 import tempfile
 import time
 
@@ -15,7 +13,7 @@ from ..mesh import load_mesh
 from ..pipeline import MatchSettings, match
 from ..spectral import prepare_shape
 from .datasets import Dataset, make_pairs
-from .report import append_row, git_revision, machine_description, peak_rss_mb, today, write_json
+from .report import append_row, command_line, git_revision, machine_description, peak_rss_mb, today, write_json
 
 TIMING_TABLE = ("timings", "Timings per shape / pair",
                 ["dataset", "what", "median s", "max s", "n", "peak RSS MB", "date", "git", "machine", "command"])
@@ -168,7 +166,7 @@ def profile_timings(data_dir: str, n_shapes: int = 5, docs: str | None = "docs",
     result = {"dataset": ds.name, "machine": machine_description(), "date": today(),
               "git_rev": git_rev, "peak_rss_mb": peak_rss_mb(),
               "timings": {k: {"median": statistics.median(v), "max": max(v), "n": len(v)} for k, v in rows.items()}}
-    command = "diffumatch " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    command = command_line()
     for k, v in result["timings"].items():
         print(f"{k}: median {v['median']:.3f} s, max {v['max']:.3f} s (n={v['n']})")
     print(f"peak RSS {result['peak_rss_mb']:.0f} MB")

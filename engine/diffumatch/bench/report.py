@@ -5,7 +5,9 @@ import datetime as _dt
 import json
 import os
 import platform
+import shlex
 import subprocess
+import sys
 
 import numpy as np
 
@@ -37,6 +39,12 @@ def machine_description() -> str:
     if torch.cuda.is_available():
         dev = torch.cuda.get_device_name(0)
     return f"{cpu}, {os.cpu_count()} cores{mem}, {dev}, torch {torch.__version__}"
+
+
+def command_line() -> str:
+    """The running command as a shell line (``diffumatch`` and its quoted arguments), for the
+    tables' command column."""
+    return "diffumatch " + " ".join(shlex.quote(a) for a in sys.argv[1:])
 
 
 def git_revision(cwd: str | None = None) -> str:
