@@ -827,6 +827,63 @@ def test_the_turn_check_keeps_a_right_map_and_takes_a_clearly_less_mixing_partne
     assert _angle_deg(kept.rotation, out.rotation) == pytest.approx(180.0, abs=1e-3)
 
 
+def test_the_extremity_hold_keeps_a_map_that_lands_its_extremities_from_a_worse_landing_trade():
+    from diffumatch.pipeline import MatchSettings, _extremity_holds
+
+    on = MatchSettings(align_extremity_hold_margin=0.05, align_extremity_hold_fit=0.15)
+    assert _extremity_holds(0.10, 0.19, on)          # rotated SCAPE_a mesh054 -> mesh056's right map and its swap
+    assert not _extremity_holds(0.10, 0.14, on)      # not worse by more than the margin
+    assert not _extremity_holds(0.19, 0.40, on)      # the kept map lands its extremities badly itself (a cat's)
+    assert not _extremity_holds(0.19, 0.07, on)      # a swap traded for the right map
+    assert not _extremity_holds(0.10, 0.19, MatchSettings())  # off by default
+
+
+def test_the_extremity_hold_keeps_the_pick_from_a_less_mixing_map_that_lands_worse():
+    from diffumatch.pipeline import MatchSettings, _overrule_by_mixing
+
+    def race(pick):  # mesh054 -> mesh056's race: a swap mixes least, and the right map (2) lands best
+        runs = [{"mixing": 0.565, "extremity": 0.275}, {"mixing": 0.881, "extremity": 0.146},
+                {"mixing": 0.801, "extremity": 0.100}]
+        return [{**r, "apart": 0.0 if k == pick else 0.3} for k, r in enumerate(runs)]
+
+    hold = MatchSettings(align_extremity_hold_margin=0.05)
+    assert _overrule_by_mixing(race(2), 2, MatchSettings()) == 0
+    held = race(2)
+    assert _overrule_by_mixing(held, 2, hold) == 2
+    assert held[0]["overrule_held"] and "overrule_held" not in held[2]
+    swapped = race(1)  # a pick that lands worse still gives way to the least mixing map
+    swapped[2]["mixing"] = 0.5
+    assert _overrule_by_mixing(swapped, 1, hold) == 2
+
+
+def test_the_extremity_hold_keeps_a_right_map_from_its_turned_partner(small_creature):
+    from diffumatch.align import map_extremity_misfit
+    from diffumatch.pipeline import Correspondence, MatchSettings, _turn_check
+
+    v, f = _elongated(small_creature)
+    src, tgt = prepare_shape(v, f, k=60), prepare_shape(v, f, k=60)  # vertex i <-> vertex i is right
+    right = np.arange(src.n_verts)
+
+    def checked(**hold):
+        kept = Correspondence(right.copy(), np.zeros((40, 40), np.float32), np.zeros((30, 30), np.float32), "x")
+        _turn_check(kept, src, tgt, MatchSettings(k_final=40, align_turn_margin=-1.0, align_turn_coverage_gap=1.0,
+                                                  **hold), (40, 50, 10), None)
+        return kept
+
+    turned = checked()  # a margin below zero: any partner wins by mixing
+    assert turned.align_turn["turned"] and not turned.align_turn["held"]
+    assert np.isnan(turned.align_turn["extremity"])  # not judged without a hold margin
+    partner_misfit = map_extremity_misfit(src, tgt, turned.align_turn["p2p"])
+    assert map_extremity_misfit(src, tgt, right) < partner_misfit - 0.01
+    held = checked(align_extremity_hold_margin=0.01, align_extremity_hold_fit=2.0)
+    assert held.align_turn["held"] and not held.align_turn["turned"]
+    assert np.array_equal(held.p2p, right) and np.allclose(held.rotation, np.eye(3))
+    assert held.align_turn["extremity"] == pytest.approx(partner_misfit)
+    # a kept map whose misfit is not below the fit is turned as before
+    unheld = checked(align_extremity_hold_margin=0.01, align_extremity_hold_fit=-1.0)
+    assert unheld.align_turn["turned"] and np.array_equal(unheld.p2p, turned.p2p)
+
+
 def test_the_turn_check_runs_on_every_raced_map(small_creature):
     from diffumatch.align import Alignment, MapDistortion, map_coverage, map_frequency_mixing, self_turns
     from diffumatch.pipeline import Correspondence, MatchSettings, _turn_race, match

@@ -28,7 +28,7 @@ ALIGN_OPTIONS = ("align_candidates", "align_full", "align_full_extremity_margin"
                  "align_full_pool_deg", "align_race_ratio", "align_race_by", "align_fast_race_by",
                  "align_race_mixing_margin", "align_race_mixing_step", "align_race_mixing_apart",
                  "align_race_extremity_margin", "align_race_extremity_fit", "align_race_samples", "align_turn_margin",
-                 "align_turn_coverage_gap",
+                 "align_turn_coverage_gap", "align_extremity_hold_margin", "align_extremity_hold_fit",
                  "align_turn_each", "align_turn_samples", "align_search", "align_search_deg", "align_search_samples",
                  "align_search_each", "align_fast_race", "align_race_draws", "align_race_mask", "align_polish",
                  "align_polish_full", "align_polish_full_min_deg", "align_proxy")
@@ -388,6 +388,13 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--align-turn-coverage-gap", type=float, default=None, metavar="G",
                         help="with the turn check: judge only a partner that covers at most G less of the source "
                              "than the kept map (default %g)" % MatchSettings.align_turn_coverage_gap)
+        sp.add_argument("--align-extremity-hold-margin", type=float, default=None, metavar="M",
+                        help="fast modes: the turn check and the mixing overrule do not trade a map whose extremity "
+                             "misfit is below --align-extremity-hold-fit for one whose misfit is higher by more "
+                             "than M (default %g; 0: off)" % MatchSettings.align_extremity_hold_margin)
+        sp.add_argument("--align-extremity-hold-fit", type=float, default=None, metavar="F",
+                        help="with an extremity hold margin: only a map whose misfit is below F is held (default "
+                             "%g)" % MatchSettings.align_extremity_hold_fit)
         sp.add_argument("--align-turn-each", type=int, default=None, choices=[0, 1],
                         help="with the turn check and a race: 1 checks every raced map before the race is judged, "
                              "0 only the kept one (default %d)" % MatchSettings.align_turn_each)

@@ -115,6 +115,11 @@ class MatchSettings:
     align_turn_coverage_gap: float = 0.05  # the turn check judges only a partner that covers at most this much
     # less of the source than the kept map: every partner that won covered within 0.025 (_turn_check)
     align_turn_samples: int = 2000  # the partner's ZoomOuts run on this many target samples (0: every vertex)
+    align_extremity_hold_margin: float = 0.0  # fast modes, > 0: the mixing judge (the turn check and the mixing
+    # overrule) does not trade a map whose extremity misfit is below align_extremity_hold_fit for one whose misfit
+    # is higher by more than this (_extremity_holds); 0: off
+    align_extremity_hold_fit: float = 0.15  # with that margin: right raced maps of people have misfits of 0.06-0.07
+    # (median), failed ones 0.17-0.31, a TOSCA_r cat's 0.19 and more; SCAPE_a mesh054 -> mesh056's right one 0.100
     align_race_mask: str = ""      # fast modes: the mask of the race's and polish's maps ("": the method's own);
     # the winning rotation then gets the method's own map (_race_fast)
     align_polish: int = 3          # fast modes: rigid refits of each race candidate through its own map (0: off);
@@ -523,11 +528,40 @@ def _record_race(out: Correspondence, race: list, winner: int) -> None:
     out.align_race = [{"rotation": r["rotation"], "distortion": r["distortion"], "orientation": r["orientation"],
                        "coverage": r["coverage"],
                        "rigidity": r["rigidity"], "signatures": r["signatures"], "extremity": r["extremity"],
-                       **({key: r[key] for key in ("mixing", "apart", "turned") if key in r}),
+                       **({key: r[key] for key in ("mixing", "apart", "turned", "turn_held", "overrule_held")
+                          if key in r}),
                        "polish_runs": max(len(r["result"].align_polish) - 1, 0),
                        **({"search_kept": r["result"].align_search_kept} if r["result"].align_search else {}),
                        "draws": r.get("draws", []), "p2p": r["result"].p2p} for r in race]
     out.align_race_winner = winner
+
+
+def _extremity_holds(kept: float, other: float, settings: MatchSettings) -> bool:
+    """Whether the mixing judge's trade of a map for another is held back
+    (``settings.align_extremity_hold_margin`` > 0): the kept map's extremity misfit ``kept``
+    (:func:`~diffumatch.align.map_extremity_misfit`) is below ``settings.align_extremity_hold_fit``,
+    so it lands a person's hands, feet and head on parts of their own shape, and the other's,
+    ``other``, is higher by more than the margin. On rotated SCAPE_a mesh054 -> mesh056 the
+    right raced map (6.37 at the race's size, misfit 0.100) mixes more (0.801) than both its
+    turned partner (a swap, 0.728, misfit 0.188) and a swapped runner-up (0.565, misfit 0.275)."""
+    margin = settings.align_extremity_hold_margin
+    return bool(margin > 0 and kept < settings.align_extremity_hold_fit and other > kept + margin)
+
+
+def _overrule_by_mixing(race: list, winner: int, settings: MatchSettings) -> int:
+    """The race's pick ``winner`` after the mixing overrule
+    (:func:`~diffumatch.align.overrule_pick` by ``mixing``, ``settings.align_race_mixing_margin``,
+    of the runs in ``race`` at least ``settings.align_race_mixing_apart`` from the pick), unless
+    the extremity hold (:func:`_extremity_holds`) keeps the pick; a held run is marked
+    ``overrule_held``."""
+    from .align import overrule_pick
+
+    mixed = overrule_pick(race, winner, by="mixing", margin=settings.align_race_mixing_margin,
+                          apart=settings.align_race_mixing_apart)
+    if mixed != winner and _extremity_holds(race[winner]["extremity"], race[mixed]["extremity"], settings):
+        race[mixed]["overrule_held"] = True
+        return winner
+    return mixed
 
 
 def _turn_check(out: Correspondence, source, target, settings: MatchSettings, mixing_k: tuple, should_cancel,
@@ -549,10 +583,12 @@ def _turn_check(out: Correspondence, source, target, settings: MatchSettings, mi
     by mixing (two ZoomOuts to the final size): the partners that won on the rows covered
     within 0.025 of their map, and more than half the partners on FAUST_r fall further
     below. The partner's ZoomOuts run on ``settings.align_turn_samples`` target samples.
-    ``kept``: the map's ``coverage`` and ``mixing`` where already judged (a race's run).
-    Records ``out.align_turn``; returns whether it turned.
+    With ``settings.align_extremity_hold_margin`` > 0 a turn that mixing wins is held back
+    where the map lands its extremities well and the partner clearly worse (:func:`_extremity_holds`).
+    ``kept``: the map's ``coverage``, ``mixing`` and ``extremity`` where already judged (a race's run).
+    Records ``out.align_turn`` (``held``: mixing won but the hold kept the map); returns whether it turned.
     """
-    from .align import map_coverage, map_frequency_mixing, turned_partner
+    from .align import map_coverage, map_extremity_misfit, map_frequency_mixing, turned_partner
 
     t0 = time.perf_counter()
     kept = kept or {}
@@ -565,8 +601,16 @@ def _turn_check(out: Correspondence, source, target, settings: MatchSettings, mi
         check_cancel(should_cancel)
         mixing = map_frequency_mixing(source, target, partner["p2p"], *mixing_k)
     turned = bool(mixing < kept_mixing - settings.align_turn_margin)  # False when not judged (NaN)
+    extremity = kept_extremity = float("nan")
+    held = False
+    if turned and settings.align_extremity_hold_margin > 0:
+        kept_extremity = kept["extremity"] if "extremity" in kept else map_extremity_misfit(source, target, out.p2p)
+        extremity = map_extremity_misfit(source, target, partner["p2p"])
+        held = _extremity_holds(kept_extremity, extremity, settings)
+        turned = not held
     out.align_turn = {"axis": partner["axis"], "p2p": partner["p2p"], "coverage": partner["coverage"],
-                      "kept_coverage": kept_coverage, "mixing": mixing, "kept_mixing": kept_mixing, "turned": turned}
+                      "kept_coverage": kept_coverage, "mixing": mixing, "kept_mixing": kept_mixing,
+                      "extremity": extremity, "kept_extremity": kept_extremity, "turned": turned, "held": held}
     if turned:
         out.p2p, out.rotation = partner["p2p"], out.rotation @ partner["turn"]
         out.fmap, out.fmap_init = partner["fmap"].cpu().numpy(), partner["fmap_init"].cpu().numpy()
@@ -589,7 +633,7 @@ def _turn_race(race: list, alignment, source, target, settings: MatchSettings, m
         if _turn_check(result, source, target, settings, mixing_k, should_cancel, kept=r):
             r.update(map_judges(alignment, source, target, result.p2p), mixing=result.align_turn["mixing"],
                      rotation=result.rotation)
-        r["turned"] = result.align_turn["turned"]
+        r["turned"], r["turn_held"] = result.align_turn["turned"], result.align_turn["held"]
 
 
 def _search(out: Correspondence, run, source, settings: MatchSettings) -> None:
@@ -745,7 +789,7 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
             for r, a in zip(race, apart_from(picked)):
                 r["apart"] = a
         if margin > 0:  # a clearly less mixing swap of the pick's map overrules the race's criterion
-            winner = overrule_pick(race, winner, by="mixing", margin=margin, apart=s.align_race_mixing_apart)
+            winner = _overrule_by_mixing(race, winner, s)
         if s.align_race_extremity_margin > 0:  # then one that lays the extremities on their like
             apart = [r["apart"] for r in race] if winner == picked else apart_from(winner)
             winner = overrule_pick([{**r, "apart": a} for r, a in zip(race, apart)], winner, by="extremity",
