@@ -246,10 +246,10 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
                        "align_polish_kept": corr.align_polish_kept} if corr.align_polish else {}),
                    # the turn check of the kept run's map (fast modes: at the race's size, before the final ZoomOut)
                    **({"align_turn": {"axis": corr.align_turn["axis"], "turned": corr.align_turn["turned"],
-                                      "held": corr.align_turn.get("held", False),
+                                      "held": corr.align_turn["held"],
                                       **{key: _rounded_or_none(corr.align_turn[key])  # None: not judged
                                          for key in ("coverage", "kept_coverage", "mixing", "kept_mixing",
-                                                     "extremity", "kept_extremity") if key in corr.align_turn},
+                                                     "extremity", "kept_extremity")},
                                       "error_x100": error_x100(corr.align_turn["p2p"])}} if corr.align_turn else {}),
                    # per search run, its map's error (at the race's size, before the final ZoomOut)
                    **({"align_search": [{"coverage": round(r["coverage"], 4), "degrees": r["degrees"],
