@@ -817,11 +817,12 @@ def test_the_turn_check_keeps_a_right_map_and_takes_a_clearly_less_mixing_partne
                                                                       align_turn_coverage_gap=-1.0))
     assert np.isnan(unjudged.align_turn["mixing"]) and not unjudged.align_turn["turned"]
     assert np.array_equal(unjudged.p2p, out.p2p)
-    # a margin below zero makes any partner win: the map, its fmaps and the rotation become the partner's
+    # a margin below zero makes any partner win (with no extremity hold, which would keep the right map):
+    # the map, its fmaps and the rotation become the partner's
     kept = Correspondence(race_map, np.zeros((40, 40), np.float32), np.zeros((30, 30), np.float32), "x",
                           rotation=out.rotation)
-    _turn_check(kept, src, tgt, MatchSettings(k_final=40, align_turn_margin=-1.0, align_turn_coverage_gap=1.0),
-                (40, 50, 10), None)
+    _turn_check(kept, src, tgt, MatchSettings(k_final=40, align_turn_margin=-1.0, align_turn_coverage_gap=1.0,
+                                              align_extremity_hold_margin=0.0), (40, 50, 10), None)
     assert kept.align_turn["turned"] and np.array_equal(kept.p2p, kept.align_turn["p2p"])
     assert kept.fmap.shape == (40, 40) and np.abs(kept.fmap).sum() > 0 and kept.fmap_init.shape == (30, 30)
     assert _angle_deg(kept.rotation, out.rotation) == pytest.approx(180.0, abs=1e-3)
@@ -835,7 +836,8 @@ def test_the_extremity_hold_keeps_a_map_that_lands_its_extremities_from_a_worse_
     assert not _extremity_holds(0.10, 0.14, on)      # not worse by more than the margin
     assert not _extremity_holds(0.19, 0.40, on)      # the kept map lands its extremities badly itself (a cat's)
     assert not _extremity_holds(0.19, 0.07, on)      # a swap traded for the right map
-    assert not _extremity_holds(0.10, 0.19, MatchSettings())  # off by default
+    assert _extremity_holds(0.10, 0.19, MatchSettings())      # on by default
+    assert not _extremity_holds(0.10, 0.19, MatchSettings(align_extremity_hold_margin=0.0))  # 0: off
 
 
 def test_the_extremity_hold_keeps_the_pick_from_a_less_mixing_map_that_lands_worse():
@@ -847,7 +849,7 @@ def test_the_extremity_hold_keeps_the_pick_from_a_less_mixing_map_that_lands_wor
         return [{**r, "apart": 0.0 if k == pick else 0.3} for k, r in enumerate(runs)]
 
     hold = MatchSettings(align_extremity_hold_margin=0.05)
-    assert _overrule_by_mixing(race(2), 2, MatchSettings()) == 0
+    assert _overrule_by_mixing(race(2), 2, MatchSettings(align_extremity_hold_margin=0.0)) == 0
     held = race(2)
     assert _overrule_by_mixing(held, 2, hold) == 2
     assert held[0]["overrule_held"] and "overrule_held" not in held[2]
@@ -870,7 +872,7 @@ def test_the_extremity_hold_keeps_a_right_map_from_its_turned_partner(small_crea
                                                   **hold), (40, 50, 10), None)
         return kept
 
-    turned = checked()  # a margin below zero: any partner wins by mixing
+    turned = checked(align_extremity_hold_margin=0.0)  # no hold, and a margin below zero: any partner wins by mixing
     assert turned.align_turn["turned"] and not turned.align_turn["held"]
     assert np.isnan(turned.align_turn["extremity"])  # not judged without a hold margin
     partner_misfit = map_extremity_misfit(src, tgt, turned.align_turn["p2p"])

@@ -115,9 +115,10 @@ class MatchSettings:
     align_turn_coverage_gap: float = 0.05  # the turn check judges only a partner that covers at most this much
     # less of the source than the kept map: every partner that won covered within 0.025 (_turn_check)
     align_turn_samples: int = 2000  # the partner's ZoomOuts run on this many target samples (0: every vertex)
-    align_extremity_hold_margin: float = 0.0  # fast modes, > 0: the mixing judge (the turn check and the mixing
+    align_extremity_hold_margin: float = 0.05  # fast modes, > 0: the mixing judge (the turn check and the mixing
     # overrule) does not trade a map whose extremity misfit is below align_extremity_hold_fit for one whose misfit
-    # is higher by more than this (_extremity_holds); 0: off
+    # is higher by more than this (_extremity_holds); 0: off. Rotated, all pairs: SCAPE_a 7.63 against 8.11, FAUST_r
+    # 2.28 and TOSCA_r 3.81 unchanged (docs/BENCHMARKS.md, "The extremity hold on all pairs")
     align_extremity_hold_fit: float = 0.15  # with that margin: right raced maps of people have misfits of 0.06-0.07
     # (median), failed ones 0.17-0.31, a TOSCA_r cat's 0.19 and more; SCAPE_a mesh054 -> mesh056's right one 0.100
     align_race_mask: str = ""      # fast modes: the mask of the race's and polish's maps ("": the method's own);
@@ -694,6 +695,8 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
     judged and overruled; with ``settings.align_turn_each`` off, or no race, only the kept map,
     at the end: :func:`_turn_check`); where a partner is kept, the result is that partner's
     map refined on to ``k_final``, not a map :func:`ini_zoomout` gives from a rotation. With
+    ``settings.align_extremity_hold_margin`` > 0 neither mixing trade (the turn, the mixing
+    overrule) is made away from a map whose extremities land well (:func:`_extremity_holds`). With
     ``settings.align_search`` > 0 the kept rotation is then hill-climbed by the coverage of
     race-size maps (:func:`_search`), whose ZoomOuts run on ``settings.align_search_samples``
     target samples; a map the search keeps is refined on to ``k_final`` like the race's (under
