@@ -1156,3 +1156,90 @@ def test_candidate_bench_on_real_pairs(tmp_path):
     assert saved["sets"] == summary["sets"]
     table = (tmp_path / "docs" / "BENCHMARKS.md").read_text()
     assert table.count("| FAUST_r | unordered | 2 |") == 3
+
+
+def test_the_kept_map_races_its_searched_rival_by_coverage_and_extremity_fit():
+    # the kept map is a clean front/back swap, its rival a rough right map far from it: by
+    # coverage the swap stays, and weighing the extremity misfit enough the right map wins
+    from dataclasses import replace
+    from scipy.spatial import cKDTree
+    from diffumatch.align import map_coverage, map_extremity_misfit
+    from diffumatch.pipeline import Correspondence, MatchSettings, _race_rival, _rival
+
+    v, f = _two_handed_figure()
+    src, tgt = prepare_shape(v, f, k=60), prepare_shape(v, f, k=60)
+    tree = cKDTree(src.verts)
+    swapped = tree.query(src.verts @ Rotation.from_rotvec([0, 0, np.pi]).as_matrix().T)[1]
+    near = tree.query(src.verts, 4)[1]
+    rough = near[np.arange(len(v)), np.random.default_rng(1).integers(1, 4, len(v))]
+    nudged = swapped.copy()
+    nudged[:20] = rough[:20]  # a map next to the kept one
+
+    def result(p2p, R=np.eye(3)):
+        return Correspondence(p2p, np.zeros((40, 40), np.float32), np.zeros((30, 30), np.float32), "x",
+                              rotation=R)
+
+    R_rough = Rotation.from_euler("z", 5, degrees=True).as_matrix()
+    race = [{"result": result(m, R), "coverage": map_coverage(src, m)}
+            for m, R in ((swapped, np.eye(3)), (nudged, np.eye(3)), (rough, R_rough))]
+    kept = race[0]["result"]
+    settings = MatchSettings(align_search=4, align_rival_weight=10.0, align_rival_fit=0.1)
+    label, rival = _rival(kept, race, 0, src, tgt, settings)
+    assert label == "race 2" and np.array_equal(rival.p2p, rough) and np.allclose(rival.rotation, R_rough)
+    assert rival is not race[2]["result"] and rival.timings == {}  # a copy: the race's records stay
+    assert _rival(kept, race[:2], 0, src, tgt, settings) is None  # only a map near the kept one
+
+    def search_run(k, R):  # every search run covers less: the search keeps the map it starts from
+        return result(np.zeros(tgt.n_verts, dtype=np.int64), R)
+
+    cov = {name: map_coverage(src, m) for name, m in (("swapped", swapped), ("rough", rough))}
+    ext = {name: map_extremity_misfit(src, tgt, m) for name, m in (("swapped", swapped), ("rough", rough))}
+    assert cov["swapped"] > cov["rough"] + 0.1 and ext["swapped"] > ext["rough"] + 0.015
+    won = replace(kept, timings={})
+    _race_rival(won, (label, rival), search_run, src, tgt, settings)
+    record = won.align_rival
+    assert record["won"] and record["from"] == "race 2" and record["search_runs"] == 4
+    assert np.array_equal(won.p2p, rough) and np.allclose(won.rotation, R_rough)
+    assert record["coverage"] == pytest.approx(cov["rough"]) and record["kept_extremity"] == pytest.approx(
+        ext["swapped"])
+    assert "align_rival" in won.timings
+    # by coverage alone (a weight too small for the misfit to tell) the kept swap stays
+    lost = replace(kept, timings={})
+    _race_rival(lost, _rival(kept, race, 0, src, tgt, settings), search_run, src, tgt,
+                replace(settings, align_rival_weight=1e-3))
+    assert not lost.align_rival["won"] and np.array_equal(lost.p2p, swapped)
+    # nor where the rival's own misfit is not below the fit
+    unfit = replace(kept, timings={})
+    _race_rival(unfit, _rival(kept, race, 0, src, tgt, settings), search_run, src, tgt,
+                replace(settings, align_rival_fit=ext["rough"]))
+    assert not unfit.align_rival["won"] and np.array_equal(unfit.p2p, swapped)
+    # the kept map's turned partner is a rival too, from the kept rotation turned; a turned map's is not
+    turn = {"turned": False, "turn": Rotation.from_rotvec([0, 0, np.pi]).as_matrix(), "p2p": rough,
+            "fmap": np.ones((40, 40), np.float32), "fmap_init": np.ones((30, 30), np.float32), "coverage": 1.0}
+    kept.align_turn = turn
+    label, partner = _rival(kept, race, 0, src, tgt, settings)
+    assert label == "turned partner" and np.array_equal(partner.p2p, rough)
+    assert np.allclose(partner.rotation, turn["turn"]) and partner.fmap is turn["fmap"]
+    kept.align_turn = {**turn, "turned": True}
+    assert _rival(kept, race, 0, src, tgt, settings)[0] == "race 2"
+
+
+def test_the_fast_mode_races_the_kept_map_against_its_searched_rival(small_creature):
+    from diffumatch.pipeline import MatchSettings, match
+
+    src, tgt, R = _rotated_elongated_pair(small_creature)
+    base = dict(align="auto", k_final=50, align_race_k=40, align_search=4, align_search_samples=0)
+    off = match(src, tgt, "ini-zoomout-resolvent", MatchSettings(**base))
+    on = match(src, tgt, "ini-zoomout-resolvent", MatchSettings(**base, align_rival_weight=3.0,
+                                                                 align_race_mixing_apart=0.0))
+    assert off.align_rival == {} and "align_rival" not in off.timings
+    # with every other map a rival, the best covering one is searched and judged
+    record = on.align_rival
+    assert record["from"].startswith("race") or record["from"] == "turned partner"
+    assert 1 <= record["search_runs"] <= 4 and "align_rival" in on.timings
+    assert record["won"] == (record["coverage"] - 3.0 * record["extremity"]
+                             > record["kept_coverage"] - 3.0 * record["kept_extremity"] + 0.01
+                             and record["extremity"] < 0.08)
+    assert _angle_deg(on.rotation, R) < 12.0 and on.p2p.shape == (tgt.n_verts,)
+    if not record["won"]:
+        assert np.array_equal(on.p2p, off.p2p)

@@ -30,7 +30,8 @@ ALIGN_OPTIONS = ("align_candidates", "align_full", "align_full_extremity_margin"
                  "align_race_extremity_margin", "align_race_extremity_fit", "align_race_samples", "align_turn_margin",
                  "align_turn_coverage_gap", "align_extremity_hold_margin", "align_extremity_hold_fit",
                  "align_turn_each", "align_turn_samples", "align_search", "align_search_deg", "align_search_samples",
-                 "align_search_each", "align_fast_race", "align_race_draws", "align_race_mask", "align_polish",
+                 "align_search_each", "align_rival_weight", "align_rival_margin", "align_rival_fit",
+                 "align_fast_race", "align_race_draws", "align_race_mask", "align_polish",
                  "align_polish_full", "align_polish_full_min_deg", "align_proxy")
 
 
@@ -423,6 +424,17 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--align-search-each", type=int, default=None, choices=[0, 1],
                         help="with the search and a race: 1 searches every raced rotation before the race is "
                              "judged, 0 only the kept one (default %d)" % MatchSettings.align_search_each)
+        sp.add_argument("--align-rival-weight", type=float, default=None, metavar="W",
+                        help="fast modes with the search, > 0: the kept map's best covering rival at least "
+                             "--align-race-mixing-apart from it is searched too, and the two searched maps race by "
+                             "coverage less W times their extremity misfit (default %g; 0: off)"
+                             % MatchSettings.align_rival_weight)
+        sp.add_argument("--align-rival-margin", type=float, default=None, metavar="M",
+                        help="with a rival weight: the rival must win by more than M (default %g)"
+                             % MatchSettings.align_rival_margin)
+        sp.add_argument("--align-rival-fit", type=float, default=None, metavar="F",
+                        help="with a rival weight: only a rival whose searched map's extremity misfit is below F may "
+                             "win (default %g)" % MatchSettings.align_rival_fit)
         sp.add_argument("--align-proxy", type=int, default=None, metavar="N",
                         help="fast modes with --align auto: run the alignment on coarse copies of at most N "
                              "vertices, then match the shapes once from its rotation (0: on the shapes; "

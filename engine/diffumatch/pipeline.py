@@ -135,6 +135,13 @@ class MatchSettings:
     # 16.75 s, TOSCA_r 4.46 against 4.48 (182), SCAPE_a 7.23 against 7.25 (40)
     align_search_each: bool = False  # with a race: search every raced run's rotation before the race is judged,
     # not only the kept one's (_race_fast)
+    align_rival_weight: float = 0.0  # fast modes with the search, > 0: the kept map's rival (the best covering of
+    # the raced maps and the kept map's turned partner at least align_race_mixing_apart from it) is searched too, and
+    # the two searched maps race by coverage less this many times their extremity misfit (_race_rival); 0: off
+    align_rival_margin: float = 0.01  # with that weight: the rival must win by more than this
+    align_rival_fit: float = 0.08  # with that weight: only a rival whose searched map's misfit is below this may win
+    # (searched right maps of people: 0.06-0.08; on rotated SCAPE_a mesh055 -> mesh066 a swap at 0.150 beat a right
+    # map at 0.208)
     align_proxy: int = 0           # fast modes, > 0: the alignment (candidates, race, polish, turn checks, search)
     # runs on coarse copies of at most this many vertices (spectral.coarse_copy), and the shapes themselves get
     # one map, from the rotation it found (_align_on_proxies); 0: on the shapes themselves
@@ -184,14 +191,20 @@ class Correspondence:
             ``MatchSettings.align_turn_margin`` > 0 (see :func:`_turn_check`, which
             :func:`_race_fast` runs): the check of the kept run's map (with a race and
             ``MatchSettings.align_turn_each``, the one its run got before the race was judged):
-            that map's best covering turned partner, its ``axis``, ``p2p`` (n_T,; at the race's
-            size), ``coverage`` and ``mixing``, the checked map's ``kept_coverage`` and
+            that map's best covering turned partner, its ``axis``, the source's ``turn`` (3, 3),
+            ``p2p`` (n_T,; at the race's size), ``fmap`` and ``fmap_init``, ``coverage`` and ``mixing``, the checked map's ``kept_coverage`` and
             ``kept_mixing`` (both mixings NaN when the partner covered too little to be judged),
             and whether the partner replaced it (``turned``).
         align_search: fast modes with alignment and ``MatchSettings.align_search`` > 0 (see
             :func:`_search`): per search run its map ``p2p`` (n_T,; at the race's size), its
             ``coverage`` and ``degrees``; align_search_kept: the index of the run kept (-1: the
             search kept the map it started from).
+        align_rival: fast modes with alignment, the search and ``MatchSettings.align_rival_weight``
+            > 0, where the kept map had a rival (see :func:`_race_rival`): where it came from
+            (``from``: ``"race K"`` or ``"turned partner"``), its searched map ``p2p`` (n_T,; at the
+            race's size), its ``coverage`` and ``extremity`` misfit, the kept searched map's
+            ``kept_coverage`` and ``kept_extremity``, its ``search_runs`` and whether it ``won``
+            (``align_search`` stays the kept map's search).
         align_proxy: with ``MatchSettings.align_proxy`` (:func:`_align_on_proxies`): the coarse
             copies' ``verts`` (source, target), the coarse alignment's ``race_runs``,
             ``polish_runs`` and ``search_runs`` and whether its race, turn check and search
@@ -226,6 +239,7 @@ class Correspondence:
     align_turn: dict = field(default_factory=dict)
     align_search: list = field(default_factory=list)
     align_search_kept: int = -1
+    align_rival: dict = field(default_factory=dict)
     align_proxy: dict = field(default_factory=dict)
     align_full_race: list = field(default_factory=list)
     align_full_race_winner: int = 0
@@ -609,12 +623,14 @@ def _turn_check(out: Correspondence, source, target, settings: MatchSettings, mi
         extremity = map_extremity_misfit(source, target, partner["p2p"])
         held = _extremity_holds(kept_extremity, extremity, settings)
         turned = not held
-    out.align_turn = {"axis": partner["axis"], "p2p": partner["p2p"], "coverage": partner["coverage"],
+    out.align_turn = {"axis": partner["axis"], "turn": partner["turn"], "p2p": partner["p2p"],
+                      "fmap": partner["fmap"].cpu().numpy(), "fmap_init": partner["fmap_init"].cpu().numpy(),
+                      "coverage": partner["coverage"],
                       "kept_coverage": kept_coverage, "mixing": mixing, "kept_mixing": kept_mixing,
                       "extremity": extremity, "kept_extremity": kept_extremity, "turned": turned, "held": held}
     if turned:
         out.p2p, out.rotation = partner["p2p"], out.rotation @ partner["turn"]
-        out.fmap, out.fmap_init = partner["fmap"].cpu().numpy(), partner["fmap_init"].cpu().numpy()
+        out.fmap, out.fmap_init = out.align_turn["fmap"], out.align_turn["fmap_init"]
     out.timings["align_turn"] = time.perf_counter() - t0  # each map is checked once
     return turned
 
@@ -652,6 +668,60 @@ def _search(out: Correspondence, run, source, settings: MatchSettings) -> None:
     if kept >= 0:
         _adopt(out, runs[kept]["result"], runs[kept]["rotation"])
     out.timings["align_search"] = time.perf_counter() - t0
+
+
+def _rival(out: Correspondence, race: list, winner: int, source, target, settings: MatchSettings):
+    """The kept map's rival for :func:`_race_rival`, or None: of the race's other runs (``race``,
+    the kept one ``winner``; each with its ``result`` and judged ``coverage``) and the kept map's
+    turned partner (``out.align_turn``), the best covering one whose map is at least
+    ``settings.align_race_mixing_apart`` from the kept map (:func:`~diffumatch.align.maps_apart`).
+    Returns (label, a copy of its race-size map with its ``rotation``)."""
+    from .align import maps_apart
+
+    options = [(r["coverage"], f"race {k}", r["result"]) for k, r in enumerate(race) if k != winner]
+    turn = out.align_turn
+    if turn and not turn["turned"]:  # a turned map's partner is the map it replaced
+        options.append((turn["coverage"], "turned partner",
+                        replace(out, p2p=turn["p2p"], fmap=turn["fmap"], fmap_init=turn["fmap_init"],
+                                rotation=out.rotation @ turn["turn"])))
+    options = [o for o in options
+               if maps_apart(source, target, out.p2p, o[2].p2p) >= settings.align_race_mixing_apart]
+    if not options:
+        return None
+    _, label, result = max(options, key=lambda o: o[0])
+    return label, replace(result, timings={}, align_search=[], align_search_kept=-1)
+
+
+def _race_rival(out: Correspondence, rival: tuple, run, source, target, settings: MatchSettings) -> None:
+    """Search the rival's rotation too (``rival``: :func:`_rival`'s label and map; ``run`` as for
+    :func:`_search`) and keep its searched map instead of ``out``'s (searched already) where
+    coverage less ``settings.align_rival_weight`` times the extremity misfit
+    (:func:`~diffumatch.align.map_extremity_misfit`) is higher by more than
+    ``settings.align_rival_margin`` and the rival's misfit is below ``settings.align_rival_fit``.
+
+    Why both searched: a person's front/back swap is often a clean map from the start, while
+    the right rotation's own map is rough where the poses differ, so judged as the race makes
+    them every judge prefers the swap (on rotated SCAPE_a's 12 failed pairs, coverage,
+    distortion, rigidity, signatures and the misfit alike). Searched, the right map is about
+    as clean, and then its hands, feet and head land on parts of their own shape clearly better
+    (docs/BENCHMARKS.md, "Searching the kept map's rival"). Records ``out.align_rival``.
+    """
+    from .align import map_coverage, map_extremity_misfit
+
+    t0 = time.perf_counter()
+    label, result = rival
+    _search(result, run, source, settings)
+    w = settings.align_rival_weight
+    kept_coverage, kept_extremity = map_coverage(source, out.p2p), map_extremity_misfit(source, target, out.p2p)
+    coverage, extremity = map_coverage(source, result.p2p), map_extremity_misfit(source, target, result.p2p)
+    won = bool(coverage - w * extremity > kept_coverage - w * kept_extremity + settings.align_rival_margin
+               and extremity < settings.align_rival_fit)
+    out.align_rival = {"from": label, "p2p": result.p2p, "coverage": coverage, "extremity": extremity,
+                       "kept_coverage": kept_coverage, "kept_extremity": kept_extremity,
+                       "search_runs": len(result.align_search), "won": won}
+    if won:
+        _adopt(out, result, result.rotation)
+    out.timings["align_rival"] = time.perf_counter() - t0
 
 
 def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignment, race_progress, progress,
@@ -762,6 +832,7 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
         return search_run
 
     t0 = time.perf_counter()
+    race, winner = [], 0
     out = polished_run(0, alignment.rotation)
     turn_each = bool(s.align_turn_margin > 0 and s.align_turn_each and alignment.runners_up)
     if alignment.runners_up:
@@ -806,7 +877,10 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
         _turn_check(out, source, target, race_settings, mixing_k, should_cancel,
                     kept=out.align_race[out.align_race_winner] if out.align_race else None)
     if s.align_search > 0 and not search_each:
-        _search(out, search_runner(0, 1), source, s)
+        rival = _rival(out, race, winner, source, target, s) if s.align_rival_weight > 0 else None
+        _search(out, search_runner(0, 2 if rival else 1), source, s)
+        if rival:
+            _race_rival(out, rival, search_runner(1, 2), source, target, s)
     if race_kind != kind:
         # the race only chose the rotation: the method's own map from there, whole; the
         # winner's race map becomes part of the race's cost
@@ -1047,7 +1121,7 @@ def match(source: PreparedShape, target: PreparedShape, method: str = "ini-zoomo
         if by_fast is not None:  # the alignment's records are the fast mode's, a race of whole runs its own
             out.align_full_race, out.align_full_race_winner = out.align_race, out.align_race_winner
             for key in ("align_race", "align_race_winner", "align_polish", "align_polish_kept", "align_turn",
-                        "align_search", "align_search_kept", "align_proxy"):
+                        "align_search", "align_search_kept", "align_rival", "align_proxy"):
                 setattr(out, key, getattr(by_fast, key))
         from .align import MIRROR_THRESHOLD, orientation_score, unmirror
 

@@ -255,6 +255,12 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
                    **({"align_search": [{"coverage": round(r["coverage"], 4), "degrees": r["degrees"],
                                          "error_x100": error_x100(r["p2p"])} for r in corr.align_search],
                        "align_search_kept": corr.align_search_kept} if corr.align_search else {}),
+                   # the kept map's searched rival (at the race's size, before the final ZoomOut)
+                   **({"align_rival": {"from": corr.align_rival["from"], "won": corr.align_rival["won"],
+                                       "search_runs": corr.align_rival["search_runs"],
+                                       **{key: round(corr.align_rival[key], 4)
+                                          for key in ("coverage", "extremity", "kept_coverage", "kept_extremity")},
+                                       "error_x100": error_x100(corr.align_rival["p2p"])}} if corr.align_rival else {}),
                    # the full mode aligned by the fast mode: the whole runs of its race, if any
                    **({"align_full_race": [{"coverage": round(r["coverage"], 4),
                                             "orientation": round(r["orientation"], 4),
@@ -343,6 +349,10 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
         summary["align_searched_pairs"] = len(searched)
         summary["align_search_runs_per_pair"] = float(np.mean([len(r["align_search"]) for r in searched]))
         summary["align_search_moved_pairs"] = int(sum(r["align_search_kept"] >= 0 for r in searched))
+    rivalled = [r["align_rival"] for r in records if "align_rival" in r]
+    if rivalled:  # pairs whose kept map raced a searched rival, and how often the rival won
+        summary["align_rival_pairs"] = len(rivalled)
+        summary["align_rival_won_pairs"] = int(sum(r["won"] for r in rivalled))
     proxied = [r["align_proxy"] for r in records if "align_proxy" in r]
     if proxied:  # the alignment ran on coarse copies: their sizes and what its stages did there
         summary["align_proxy_pairs"] = len(proxied)
