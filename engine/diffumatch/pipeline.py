@@ -192,7 +192,8 @@ class Correspondence:
             :func:`_race_fast` runs): the check of the kept run's map (with a race and
             ``MatchSettings.align_turn_each``, the one its run got before the race was judged):
             that map's best covering turned partner, its ``axis``, the source's ``turn`` (3, 3),
-            ``p2p`` (n_T,; at the race's size), ``fmap`` and ``fmap_init``, ``coverage`` and ``mixing``, the checked map's ``kept_coverage`` and
+            ``p2p`` (n_T,; at the race's size), ``fmap`` and ``fmap_init``, ``coverage`` and
+            ``mixing``, the checked map's ``kept_coverage`` and
             ``kept_mixing`` (both mixings NaN when the partner covered too little to be judged),
             and whether the partner replaced it (``turned``).
         align_search: fast modes with alignment and ``MatchSettings.align_search`` > 0 (see
