@@ -702,10 +702,11 @@ def _race_rival(out: Correspondence, rival: tuple, run, source, target, settings
 
     Why both searched: a person's front/back swap is often a clean map from the start, while
     the right rotation's own map is rough where the poses differ, so judged as the race makes
-    them every judge prefers the swap (on rotated SCAPE_a's 12 failed pairs, coverage,
-    distortion, rigidity, signatures and the misfit alike). Searched, the right map is about
-    as clean, and then its hands, feet and head land on parts of their own shape clearly better
-    (docs/BENCHMARKS.md, "Searching the kept map's rival"). Records ``out.align_rival``.
+    them the judges prefer the swap (on five of the six failed rotated SCAPE_a pairs whose race
+    held a right map, coverage, distortion, rigidity and signatures at once). Searched, the
+    right map is about as clean, and then its hands, feet and head land on parts of their own
+    shape clearly better (docs/BENCHMARKS.md, "Searching the kept map's rival"). Records
+    ``out.align_rival``.
     """
     from .align import map_coverage, map_extremity_misfit
 
