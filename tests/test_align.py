@@ -146,8 +146,44 @@ def test_wide_candidates_hold_a_swap_of_the_short_axes(small_creature):
     assert min(_angle_deg(Q, truth) for Q in wide) < 15.0
     al = estimate_rotation(src, tgt, candidates="wide")
     assert _angle_deg(al.rotation, truth) < 15.0
+    assert al.wide == 0  # the pick is the wide set's own: only it holds the truth
+    assert estimate_rotation(src, tgt).wide == -1
     with pytest.raises(ValueError, match="candidate set"):
         estimate_rotation(src, tgt, candidates="all")
+    # in the fast mode's race the wide set's racer is marked; with a margin nothing beats, it is no
+    # pick (the overrules, turn checks and search off, so the race's criterion alone picks)
+    from diffumatch.pipeline import MatchSettings, match
+
+    base = dict(align="auto", align_candidates="wide", k_final=40, align_race_k=30, align_search=0,
+                align_polish=0, align_turn_margin=0.0, align_race_mixing_margin=0.0,
+                align_race_extremity_margin=0.0)
+    free = match(src, tgt, "ini-zoomout-resolvent", MatchSettings(**base, align_wide_margin=0.0))
+    held = match(src, tgt, "ini-zoomout-resolvent", MatchSettings(**base, align_wide_margin=1.0))
+    marked = [k for k, r in enumerate(free.align_race) if r.get("wide")]
+    assert len(marked) == 1 and [k for k, r in enumerate(held.align_race) if r.get("wide")] == marked
+    coverage = [r["coverage"] for r in free.align_race]
+    assert free.align_race_winner == int(np.argmax(coverage))
+    assert held.align_race_winner != marked[0]
+    assert held.align_race[marked[0]].get("wide_held", False) == (free.align_race_winner == marked[0])
+    # nor does a held racer overrule the pick, even where every map is far enough to (apart 0)
+    judged = MatchSettings(**{**base, "align_race_mixing_margin": 1e-6, "align_race_extremity_margin": 1e-6,
+                              "align_race_extremity_fit": 10.0, "align_race_mixing_apart": 0.0},
+                           align_wide_margin=1.0)
+    assert match(src, tgt, "ini-zoomout-resolvent", judged).align_race_winner != marked[0]
+
+
+def test_a_near_tie_of_the_wide_racer_goes_to_the_best_plausible_one():
+    from diffumatch.pipeline import _hold_plausible
+
+    race = [{"coverage": 0.70, "mixing": 0.8}, {"coverage": 0.705, "mixing": 0.7}, {"coverage": 0.60, "mixing": 0.9}]
+    assert _hold_plausible(race, 1, 1, "coverage", 0.01) == 0  # the wide racer by 0.005: held
+    assert _hold_plausible(race, 1, 1, "coverage", 0.004) == 1  # by more than the margin
+    assert _hold_plausible(race, 1, 1, "coverage", 0.0) == 1  # off
+    assert _hold_plausible(race, 0, 1, "coverage", 0.01) == 0  # a plausible pick stays
+    assert _hold_plausible(race, 1, -1, "coverage", 0.01) == 1  # no wide racer
+    assert _hold_plausible(race, 1, 1, "mixing", 0.2) == 0  # lower is better: 0.1 better, within 0.2
+    assert _hold_plausible(race, 1, 1, "mixing", 0.05) == 1
+    assert _hold_plausible(race[1:2], 0, 0, "coverage", 0.01) == 0  # alone, nothing to hold it for
 
 
 def test_wide_candidates_add_half_turns_where_the_short_axes_are_alike():
@@ -257,9 +293,11 @@ def test_full_mode_aligned_by_the_fast_mode_runs_the_optimiser_once_from_its_rot
     settings = MatchSettings(zero_shot=zs, align="auto", align_full="fast", align_search=2)
     stages = []
     out = match(src, tgt, "diffumatch", settings, progress=lambda s, fr: stages.append((s, fr)))
-    # the rotation is the fast mode's alignment's, whose records it keeps
+    # the rotation is the fast mode's alignment's (with the full mode's own candidate set and rival
+    # weight, not the fast modes'), whose records it keeps
     fast = match(src, tgt, FAST_ALIGN_METHOD, MatchSettings(zero_shot=zs, align="auto", align_search=2,
-                                                            mirror_check=False))
+                                                            mirror_check=False, align_candidates="plausible",
+                                                            align_rival_weight=0.0))
     assert np.allclose(out.rotation, fast.rotation)
     assert _angle_deg(out.rotation, R) < 30.0
     assert len(out.align_race) == len(fast.align_race) > 0 and out.align_race_winner == fast.align_race_winner
@@ -367,7 +405,8 @@ def test_fast_mode_races_distinct_candidates_and_keeps_the_winners_rotation(smal
     settings = MatchSettings(align="auto", k_final=50, align_race_k=40)
     stages = []
     out = match(src, tgt, "ini-zoomout-resolvent", settings, progress=lambda s, fr: stages.append((s, fr)))
-    assert len(out.align_race) == 1 + len(al.runners_up)
+    raced = estimate_rotation(src, tgt, n_race=3, candidates=settings.align_candidates)
+    assert len(out.align_race) == 1 + len(raced.runners_up) >= 1 + len(al.runners_up)
     assert _angle_deg(out.rotation, R) < 3.0
     # every candidate was polished before the race; the polish records are the winner's own
     assert all(r["polish_runs"] >= 0 and r["rigidity"] >= 0.0 for r in out.align_race)
@@ -1229,7 +1268,7 @@ def test_the_fast_mode_races_the_kept_map_against_its_searched_rival(small_creat
 
     src, tgt, R = _rotated_elongated_pair(small_creature)
     base = dict(align="auto", k_final=50, align_race_k=40, align_search=4, align_search_samples=0)
-    off = match(src, tgt, "ini-zoomout-resolvent", MatchSettings(**base))
+    off = match(src, tgt, "ini-zoomout-resolvent", MatchSettings(**base, align_rival_weight=0.0))
     on = match(src, tgt, "ini-zoomout-resolvent", MatchSettings(**base, align_rival_weight=3.0,
                                                                  align_race_mixing_apart=0.0))
     assert off.align_rival == {} and "align_rival" not in off.timings
@@ -1243,3 +1282,21 @@ def test_the_fast_mode_races_the_kept_map_against_its_searched_rival(small_creat
     assert _angle_deg(on.rotation, R) < 12.0 and on.p2p.shape == (tgt.n_verts,)
     if not record["won"]:
         assert np.array_equal(on.p2p, off.p2p)
+
+
+def test_the_full_modes_fast_alignment_has_its_own_candidates_and_rival(monkeypatch):
+    # the full mode's rows were measured with the plausible set and no rival: the fast modes' choice
+    # of both does not reach its fast-mode alignment
+    import diffumatch.pipeline as pipeline
+
+    seen = {}
+    monkeypatch.setattr(pipeline, "match", lambda source, target, method, settings, *rest: seen.setdefault(
+        "settings", settings))
+    fast = pipeline.MatchSettings(align_candidates="wide", align_rival_weight=3.0)
+    pipeline._align_by_fast_mode(None, None, fast, None, None, None)
+    assert seen["settings"].align_candidates == "plausible" and seen["settings"].align_rival_weight == 0.0
+    assert not seen["settings"].mirror_check
+    seen.clear()
+    pipeline._align_by_fast_mode(None, None, pipeline.MatchSettings(align_full_candidates="wide",
+                                                                    align_full_rival_weight=2.0), None, None, None)
+    assert seen["settings"].align_candidates == "wide" and seen["settings"].align_rival_weight == 2.0

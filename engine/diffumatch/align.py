@@ -86,7 +86,9 @@ class Alignment:
     best first, each refined like the winner: the probed candidates whose probe maps came close
     (full mode, :func:`probe_rotation`) or the next best refined candidates
     (:func:`estimate_rotation` with ``n_race`` > 1); distortion: the :class:`MapDistortion` that scored them, to
-    score the runs' final maps with (:func:`race_runners_up`)."""
+    score the runs' final maps with (:func:`race_runners_up`); wide: the race index (0:
+    ``rotation``, k: ``runners_up[k - 1]``) of the candidate only the wide set holds, -1 where
+    none races (:func:`estimate_rotation` with ``candidates="wide"``)."""
 
     rotation: np.ndarray
     score: float
@@ -94,6 +96,7 @@ class Alignment:
     n_candidates: int
     runners_up: list = field(default_factory=list)
     distortion: "MapDistortion | None" = None
+    wide: int = -1
 
 
 def _area_centroid(shape: PreparedShape) -> np.ndarray:
@@ -939,6 +942,7 @@ def estimate_rotation(source: PreparedShape, target: PreparedShape, *, settings=
             if far_from(R, refined):
                 refined.append((value, R))
         refined = refined[:max(n_race, 1)]
+        wide = -1
         if extra:
             # the wide set's others add one racer where their best beats the worst kept, and never
             # push a plausible one out: with the race's places shared, rotated SCAPE_a mesh052 ->
@@ -946,9 +950,11 @@ def estimate_rotation(source: PreparedShape, target: PreparedShape, *, settings=
             best = refit(*min(extra, key=lambda c: c[0]))
             if far_from(best[1], refined) and best[0] < refined[-1][0]:
                 refined = sorted(refined + [best], key=lambda c: c[0])
-                refined = refined[:1] if n_race <= 1 else refined
+                wide = next(i for i, c in enumerate(refined) if c is best)
+                if n_race <= 1:
+                    refined, wide = refined[:1], (0 if wide == 0 else -1)
         return Alignment(refined[0][1], refined[0][0], [v for v, _, _ in scored + extra], len(scored) + len(extra),
-                         [R for _, R in refined[1:]], score.distortion)
+                         [R for _, R in refined[1:]], score.distortion, wide)
 
 
 @contextlib.contextmanager

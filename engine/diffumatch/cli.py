@@ -24,13 +24,15 @@ def _degrees_list(text: str) -> tuple:
 
 
 # the --align-* options, as settings names
-ALIGN_OPTIONS = ("align_candidates", "align_full", "align_full_extremity_margin", "align_full_race_gap",
+ALIGN_OPTIONS = ("align_candidates", "align_full_candidates", "align_full_rival_weight", "align_full",
+                 "align_full_extremity_margin", "align_full_race_gap",
                  "align_full_pool_deg", "align_race_ratio", "align_race_by", "align_fast_race_by",
                  "align_race_mixing_margin", "align_race_mixing_step", "align_race_mixing_apart",
                  "align_race_extremity_margin", "align_race_extremity_fit", "align_race_samples", "align_turn_margin",
                  "align_turn_coverage_gap", "align_extremity_hold_margin", "align_extremity_hold_fit",
                  "align_turn_each", "align_turn_samples", "align_search", "align_search_deg", "align_search_samples",
                  "align_search_each", "align_rival_weight", "align_rival_margin", "align_rival_fit",
+                 "align_wide_margin",
                  "align_fast_race", "align_race_draws", "align_race_mask", "align_polish",
                  "align_polish_full", "align_polish_full_min_deg", "align_proxy")
 
@@ -406,11 +408,20 @@ def build_parser() -> argparse.ArgumentParser:
                         help="fast modes: the race's and polish's ZoomOuts run on N target samples (0: every vertex; "
                              "default %d)" % MatchSettings.align_race_samples)
         sp.add_argument("--align-candidates", default=None, choices=["plausible", "wide"],
-                        help="fast modes with --align auto (and the full mode's fast-mode alignment): the candidate "
-                             "rotations the cheap maps rank first: "
+                        help="fast modes with --align auto: the candidate rotations the cheap maps rank first: "
                              "plausible (principal axes of clearly different extent keep their order) or wide "
                              "(also the swap of the two shorter axes, and half-way turns where those are alike; "
                              "default %s)" % MatchSettings.align_candidates)
+        sp.add_argument("--align-full-candidates", default=None, choices=["plausible", "wide"],
+                        help="the full mode's fast-mode alignment: its --align-candidates (default %s)"
+                             % MatchSettings.align_full_candidates)
+        sp.add_argument("--align-full-rival-weight", type=float, default=None, metavar="W",
+                        help="the full mode's fast-mode alignment: its --align-rival-weight (default %g)"
+                             % MatchSettings.align_full_rival_weight)
+        sp.add_argument("--align-wide-margin", type=float, default=None, metavar="M",
+                        help="with wide candidates, > 0: the wide set's racer is the race's pick only where it "
+                             "beats the best plausible one by more than M; a closer pick goes to the plausible one "
+                             "(default %g; 0: off)" % MatchSettings.align_wide_margin)
         sp.add_argument("--align-search", type=int, default=None, metavar="N",
                         help="fast modes with --align auto: after the race, at most N runs hill-climb the kept "
                              "rotation by turns about the target's axes, keeping the map that covers the most of "

@@ -75,10 +75,15 @@ class MatchSettings:
     align_full_race_gap: float = 0.01  # with align_full "fast", > 0: a map of the fast mode's race at least
     # align_race_mixing_apart from the kept one's that covers the source within this much of it gets a whole run
     # too, and the final maps race by align_race_by (_fast_rivals); 0: one run
-    align_candidates: str = "plausible"  # fast modes, and the full mode's fast-mode alignment (align_full "fast",
-    # "pooled"): the candidate rotations the cheap maps rank first (align.estimate_rotation, align.CANDIDATE_SETS):
-    # "plausible" (principal axes of clearly different extent keep their order) or "wide" (also the swap of the
-    # two shorter axes, and half-way turns where those are alike; align.wide_rotations)
+    align_candidates: str = "wide"  # fast modes: the candidate rotations the cheap maps rank first
+    # (align.estimate_rotation, align.CANDIDATE_SETS): "plausible" (principal axes of clearly different extent keep
+    # their order) or "wide" (also the swap of the two shorter axes, and half-way turns where those are alike;
+    # align.wide_rotations). "wide", with the rival and the wide margin, the default: rotated, all pairs, SCAPE_a /
+    # FAUST_r / TOSCA_r 5.98 / 2.27 / 3.51 against 7.63 / 2.28 / 3.81 for the plausible set with neither
+    # (docs/BENCHMARKS.md, "Holding a near tie for the plausible candidates")
+    align_full_candidates: str = "plausible"  # the full mode's fast-mode alignment (align_full "fast", "pooled"):
+    # its align_candidates; apart, because the full mode's rows were measured with the plausible set only
+    align_full_rival_weight: float = 0.0  # the same for its align_rival_weight
     align_probe_steps: int = 10    # full mode: choose the rotation by short runs of this many steps (0: cheap score)
     align_race_ratio: float = 2.0  # full mode: also run to the end the candidate whose probe came this close (0: off);
     # 2 rather than 1.5: rotated FAUST_r, first 40, 2.57 against 3.81 (docs/BENCHMARKS.md, alignment)
@@ -87,6 +92,9 @@ class MatchSettings:
     # "rigidity" helps on people and loses on TOSCA_r's cats (docs/BENCHMARKS.md, "Polishing every candidate");
     # "signatures" keeps clean swaps over rough right maps (docs/BENCHMARKS.md, "Judging the race by wave-kernel ...")
     align_fast_race: int = 3       # fast modes: the best this many refined candidates race (1: off)
+    align_wide_margin: float = 0.01  # fast modes with align_candidates "wide", > 0: the wide set's racer is the
+    # race's pick only where it beats the best plausible one by more than this (by align_fast_race_by); a closer
+    # pick goes to the plausible one, and the wide one may still win as its rival (_hold_plausible); 0: off
     align_race_k: int = 60         # fast modes: the race compares maps refined to this size
     align_race_samples: int = 0    # fast modes: the race's and polish's ZoomOuts run on this many target samples
     # (0: every vertex); their final point maps, which the judges and refits read, still cover every vertex
@@ -135,7 +143,7 @@ class MatchSettings:
     # 16.75 s, TOSCA_r 4.46 against 4.48 (182), SCAPE_a 7.23 against 7.25 (40)
     align_search_each: bool = False  # with a race: search every raced run's rotation before the race is judged,
     # not only the kept one's (_race_fast)
-    align_rival_weight: float = 0.0  # fast modes with the search, > 0: the kept map's rival (the best covering of
+    align_rival_weight: float = 3.0  # fast modes with the search, > 0: the kept map's rival (the best covering of
     # the raced maps and the kept map's turned partner at least align_race_mixing_apart from it) is searched too, and
     # the two searched maps race by coverage less this many times their extremity misfit (_race_rival); 0: off
     align_rival_margin: float = 0.01  # with that weight: the rival must win by more than this
@@ -544,12 +552,34 @@ def _record_race(out: Correspondence, race: list, winner: int) -> None:
     out.align_race = [{"rotation": r["rotation"], "distortion": r["distortion"], "orientation": r["orientation"],
                        "coverage": r["coverage"],
                        "rigidity": r["rigidity"], "signatures": r["signatures"], "extremity": r["extremity"],
-                       **({key: r[key] for key in ("mixing", "apart", "turned", "turn_held", "overrule_held")
-                          if key in r}),
+                       **({key: r[key] for key in ("mixing", "apart", "turned", "turn_held", "overrule_held",
+                                                   "wide", "wide_held") if key in r}),
                        "polish_runs": max(len(r["result"].align_polish) - 1, 0),
                        **({"search_kept": r["result"].align_search_kept} if r["result"].align_search else {}),
                        "draws": r.get("draws", []), "p2p": r["result"].p2p} for r in race]
     out.align_race_winner = winner
+
+
+def _hold_plausible(judged: list, winner: int, wide: int, by: str, margin: float) -> int:
+    """The race's pick ``winner`` of ``judged`` (dicts holding the criterion ``by``), given to the
+    best of the other runs where it is the wide set's racer ``wide``
+    (:attr:`~diffumatch.align.Alignment.wide`) and judged better than that one by no more than
+    ``margin``. The wide set adds the orientations that the shapes' principal axes argue against
+    (the two shorter axes swapped, half-way turns), so a near tie goes to a plausible one. On
+    rotated SCAPE_a mesh056 -> mesh069 a wide racer's front/back swap covered 0.0013 more of the
+    source than the right map, and on TOSCA_r cat4 -> cat8 a wide head/tail swap 0.0084 more;
+    the wide racer that mended mesh069 -> mesh071 by 0.0072 then wins as the kept map's rival
+    (:func:`_race_rival`; docs/BENCHMARKS.md, "Holding a near tie for the plausible candidates").
+    A held racer does not overrule the pick either (:func:`_race_fast`): on mesh056 -> mesh069
+    the mixing overrule gave the pick straight back to the wide swap."""
+    from .align import LOWER_IS_BETTER, best_judged
+
+    if margin <= 0 or wide < 0 or winner != wide or len(judged) < 2:
+        return winner
+    others = [k for k in range(len(judged)) if k != wide]
+    best = others[best_judged([judged[k] for k in others], by)]
+    gap = judged[wide][by] - judged[best][by]
+    return best if (-gap if by in LOWER_IS_BETTER else gap) <= margin else winner
 
 
 def _extremity_holds(kept: float, other: float, settings: MatchSettings) -> bool:
@@ -844,6 +874,8 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
         for k, r in enumerate(race):  # each run's polished rotation, not the one it started from
             r["rotation"] = r["result"].rotation
             r["draws"] = draws[k]
+            if k == alignment.wide:
+                r["wide"] = True
         if turn_each:  # each run's map may give way to its turned partner before the race is judged
             _turn_race(race, alignment, source, target, race_settings, mixing_k, should_cancel)
             winner = best_judged(race, by)
@@ -855,8 +887,14 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
                                         mixing_k if by == "mixing" or margin > 0 else None),
                              rotation=r["result"].rotation)
             winner = best_judged(race, by)
+        judged = race
         if n_draws > 1:  # judged by the mean over each candidate's draws
-            winner = best_judged([{by: float(np.mean([r[by]] + r["draws"]))} for r in race], by)
+            judged = [{by: float(np.mean([r[by]] + r["draws"]))} for r in race]
+            winner = best_judged(judged, by)
+        held = _hold_plausible(judged, winner, alignment.wide, by, s.align_wide_margin)
+        if held != winner:
+            race[winner]["wide_held"], winner = True, held
+
         def apart_from(k):  # each raced map's distance from run k's
             return [maps_apart(source, target, race[k]["result"].p2p, r["result"].p2p) for r in race]
 
@@ -864,11 +902,20 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
         if margin > 0 or s.align_race_extremity_margin > 0:  # recorded: the distances from the race's pick
             for r, a in zip(race, apart_from(picked)):
                 r["apart"] = a
+
+        def overrulers(apart):  # a wide racer held back for a near tie overrules nothing (no distance is
+            # below 0, so none is near enough): it stays a rival
+            return [{**r, "apart": -1.0 if r.get("wide_held") else a} for r, a in zip(race, apart)]
+
         if margin > 0:  # a clearly less mixing swap of the pick's map overrules the race's criterion
-            winner = _overrule_by_mixing(race, winner, s)
+            pool = overrulers([r["apart"] for r in race])
+            winner = _overrule_by_mixing(pool, winner, s)
+            for r, p in zip(race, pool):
+                if p.get("overrule_held"):
+                    r["overrule_held"] = True
         if s.align_race_extremity_margin > 0:  # then one that lays the extremities on their like
             apart = [r["apart"] for r in race] if winner == picked else apart_from(winner)
-            winner = overrule_pick([{**r, "apart": a} for r, a in zip(race, apart)], winner, by="extremity",
+            winner = overrule_pick(overrulers(apart), winner, by="extremity",
                                    margin=s.align_race_extremity_margin, apart=s.align_race_mixing_apart,
                                    below=s.align_race_extremity_fit)
         out = race[winner]["result"]
@@ -968,7 +1015,9 @@ def _align_by_fast_mode(source: PreparedShape, target: PreparedShape, settings: 
     the fast mode's :class:`Correspondence` (its map is not used; its ``align_*`` records are the
     alignment's). ``bar``: the (start, end) of the progress bar it fills.
     """
-    return match(source, target, FAST_ALIGN_METHOD, replace(settings, mirror_check=False),
+    fast = replace(settings, mirror_check=False, align_candidates=settings.align_full_candidates,
+                   align_rival_weight=settings.align_full_rival_weight)
+    return match(source, target, FAST_ALIGN_METHOD, fast,
                  _scaled_progress(progress, *bar, "aligning by the fast mode: "), should_cancel, prior)
 
 

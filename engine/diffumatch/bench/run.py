@@ -231,7 +231,8 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
                                        "extremity": round(r["extremity"], 4),
                                        **({key: round(r[key], 4) for key in ("mixing", "apart") if key in r}),
                                        **({"turned": r["turned"]} if "turned" in r else {}),
-                                       **({key: True for key in ("turn_held", "overrule_held") if r.get(key)}),
+                                       **({key: True for key in ("turn_held", "overrule_held", "wide", "wide_held")
+                                          if r.get(key)}),
                                        "polish_runs": r["polish_runs"],
                                        **({"search_kept": r["search_kept"]} if "search_kept" in r else {}),
                                        **({"draws": [round(v, 4) for v in r["draws"]]} if r.get("draws") else {}),
