@@ -162,9 +162,8 @@ def test_wide_candidates_hold_a_swap_of_the_short_axes(small_creature):
     marked = [k for k, r in enumerate(free.align_race) if r.get("wide")]
     assert len(marked) == 1 and [k for k, r in enumerate(held.align_race) if r.get("wide")] == marked
     coverage = [r["coverage"] for r in free.align_race]
-    assert free.align_race_winner == int(np.argmax(coverage))
-    assert held.align_race_winner != marked[0]
-    assert held.align_race[marked[0]].get("wide_held", False) == (free.align_race_winner == marked[0])
+    assert free.align_race_winner == int(np.argmax(coverage)) == marked[0]  # unheld, the wide racer wins
+    assert held.align_race_winner != marked[0] and held.align_race[marked[0]]["wide_held"]
     # nor does a held racer overrule the pick, even where every map is far enough to (apart 0)
     judged = MatchSettings(**{**base, "align_race_mixing_margin": 1e-6, "align_race_extremity_margin": 1e-6,
                               "align_race_extremity_fit": 10.0, "align_race_mixing_apart": 0.0},
@@ -347,7 +346,8 @@ def test_pooled_full_mode_alignment_races_the_fast_modes_rotation_against_the_pr
     zs = ZeroShotSettings(iterations=2, net=FeatureNetSettings(k_eig=60))
     base = dict(zero_shot=zs, align="auto", align_search=0, align_polish=0, align_polish_full=0, align_probe_steps=2)
     probes = match(src, tgt, "diffumatch", MatchSettings(**base, align_full="probes"))
-    fast = match(src, tgt, FAST_ALIGN_METHOD, MatchSettings(**base, mirror_check=False))
+    fast = match(src, tgt, FAST_ALIGN_METHOD, MatchSettings(**base, mirror_check=False, align_candidates="plausible",
+                                                            align_rival_weight=0.0))  # the full mode's own
     # the fast mode's rotation always joins: its whole run is the race's last, judged with the probes' runs
     stages = []
     out = match(src, tgt, "diffumatch", MatchSettings(**base, align_full="pooled", align_full_pool_deg=-1.0),
@@ -1284,10 +1284,27 @@ def test_the_fast_mode_races_the_kept_map_against_its_searched_rival(small_creat
         assert np.array_equal(on.p2p, off.p2p)
 
 
-def test_the_full_modes_fast_alignment_has_its_own_candidates_and_rival(monkeypatch):
+def test_the_full_modes_fast_alignment_has_its_own_candidates_and_rival(monkeypatch, small_creature):
     # the full mode's rows were measured with the plausible set and no rival: the fast modes' choice
-    # of both does not reach its fast-mode alignment
+    # of both does not reach its fast-mode alignment, nor its cheap score without probes
+    import diffumatch.align as align
     import diffumatch.pipeline as pipeline
+
+    class Ranked(Exception):
+        pass
+
+    def ranked(*args, candidates, **kwargs):
+        raise Ranked(candidates)
+
+    monkeypatch.setattr(align, "estimate_rotation", ranked)
+    src, tgt, _ = _rotated_elongated_pair(small_creature)
+    for method, settings, expected in (
+            ("diffumatch", pipeline.MatchSettings(align="auto", align_probe_steps=0), "plausible"),
+            ("diffumatch", pipeline.MatchSettings(align="auto", align_probe_steps=0, align_full_candidates="wide"),
+             "wide"),
+            ("ini-zoomout-resolvent", pipeline.MatchSettings(align="auto"), "wide")):
+        with pytest.raises(Ranked, match=expected):
+            pipeline.match(src, tgt, method, settings)
 
     seen = {}
     monkeypatch.setattr(pipeline, "match", lambda source, target, method, settings, *rest: seen.setdefault(

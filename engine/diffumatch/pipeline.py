@@ -81,8 +81,9 @@ class MatchSettings:
     # align.wide_rotations). "wide", with the rival and the wide margin, the default: rotated, all pairs, SCAPE_a /
     # FAUST_r / TOSCA_r 5.98 / 2.27 / 3.51 against 7.63 / 2.28 / 3.81 for the plausible set with neither
     # (docs/BENCHMARKS.md, "Holding a near tie for the plausible candidates")
-    align_full_candidates: str = "plausible"  # the full mode's fast-mode alignment (align_full "fast", "pooled"):
-    # its align_candidates; apart, because the full mode's rows were measured with the plausible set only
+    align_full_candidates: str = "plausible"  # the full mode's fast-mode alignment (align_full "fast", "pooled"),
+    # and its cheap score without probes: its align_candidates; apart, because the full mode's rows were measured
+    # with the plausible set only
     align_full_rival_weight: float = 0.0  # the same for its align_rival_weight
     align_probe_steps: int = 10    # full mode: choose the rotation by short runs of this many steps (0: cheap score)
     align_race_ratio: float = 2.0  # full mode: also run to the end the candidate whose probe came this close (0: off);
@@ -1030,8 +1031,8 @@ def _fast_rivals(by_fast: Correspondence, source: PreparedShape, target: Prepare
     that close is a near tie: on TOSCA_r cat0 -> cat2 the fast mode kept a cat's head/tail swap
     over the right map by 0.0022 of coverage. Whole runs are judged like the probe alignment's
     race (``settings.align_race_by``). None where the fast race's own criterion did not keep its
-    winner (an overrule did, :func:`_race_fast`): judged by coverage again, the pick the
-    overrule turned down would come back.
+    winner (an overrule did, or the hold of a near-tied wide racer, :func:`_hold_plausible`):
+    judged by coverage again, the pick turned down would come back.
     """
     from .align import best_judged, maps_apart
 
@@ -1157,10 +1158,14 @@ def match(source: PreparedShape, target: PreparedShape, method: str = "ini-zoomo
             else:
                 # the cheap maps that rank the candidates use the resolvent mask whatever the method's:
                 # on the first 18 rotated FAUST_r pairs the distilled mask's put a wrong rotation
-                # first on 4, the resolvent's on 2 (docs/BENCHMARKS.md, "The race in the fast mode")
+                # first on 4, the resolvent's on 2 (docs/BENCHMARKS.md, "The race in the fast mode");
+                # the full mode's cheap score (no probes) ranks its own candidate set
+                full = method == "diffumatch"
                 alignment = estimate_rotation(source, target, settings=settings, mask_kind="resolvent",
-                                              should_cancel=should_cancel, candidates=settings.align_candidates,
-                                              n_race=1 if method == "diffumatch" else settings.align_fast_race)
+                                              should_cancel=should_cancel,
+                                              candidates=settings.align_full_candidates if full
+                                              else settings.align_candidates,
+                                              n_race=1 if full else settings.align_fast_race)
                 rotation = alignment.rotation
             t_align = time.perf_counter() - t1
             if progress:
