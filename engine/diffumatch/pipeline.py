@@ -909,11 +909,9 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
             return [{**r, "apart": -1.0 if r.get("wide_held") else a} for r, a in zip(race, apart)]
 
         if margin > 0:  # a clearly less mixing swap of the pick's map overrules the race's criterion
-            pool = overrulers([r["apart"] for r in race])
-            winner = _overrule_by_mixing(pool, winner, s)
-            for r, p in zip(race, pool):
-                if p.get("overrule_held"):
-                    r["overrule_held"] = True
+            # on the race's own runs, where the overrule marks the one it holds back; a held wide racer's copy
+            winner = _overrule_by_mixing([{**r, "apart": -1.0} if r.get("wide_held") else r for r in race],
+                                         winner, s)
         if s.align_race_extremity_margin > 0:  # then one that lays the extremities on their like
             apart = [r["apart"] for r in race] if winner == picked else apart_from(winner)
             winner = overrule_pick(overrulers(apart), winner, by="extremity",
