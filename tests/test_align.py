@@ -1252,6 +1252,24 @@ def test_the_kept_map_races_its_searched_rival_by_coverage_and_extremity_fit():
     _race_rival(unfit, _rival(kept, race, 0, src, tgt, settings), search_run, src, tgt,
                 replace(settings, align_rival_fit=ext["rough"]))
     assert not unfit.align_rival["won"] and np.array_equal(unfit.p2p, swapped)
+    assert not record["blind"] and not unfit.align_rival["blind"]
+    # where both misfits are at least the blind fit, the misfit tells nothing and coverage alone
+    # judges: the kept swap covers more, so it stays at any weight
+    blind = replace(settings, align_rival_blind_fit=min(ext.values()))
+    stays = replace(kept, timings={})
+    _race_rival(stays, _rival(kept, race, 0, src, tgt, settings), search_run, src, tgt, blind)
+    assert stays.align_rival["blind"] and not stays.align_rival["won"] and np.array_equal(stays.p2p, swapped)
+    # and a rival that covers more by more than the blind margin wins though its misfit is high
+    rough_kept = result(rough, R_rough)
+    swap_wins = replace(rough_kept, timings={})
+    _race_rival(swap_wins, ("race 0", result(swapped)), search_run, src, tgt, blind)
+    assert swap_wins.align_rival["blind"] and swap_wins.align_rival["won"] and np.array_equal(swap_wins.p2p, swapped)
+    # not by a margin it does not clear, nor with the blind judge off (the weighted rule and fit hold it)
+    for unconvinced in (replace(blind, align_rival_blind_margin=cov["swapped"] - cov["rough"] + 0.01),
+                        replace(blind, align_rival_blind_fit=0.0)):
+        held = replace(rough_kept, timings={})
+        _race_rival(held, ("race 0", result(swapped)), search_run, src, tgt, unconvinced)
+        assert not held.align_rival["won"] and np.array_equal(held.p2p, rough)
     # the kept map's turned partner is a rival too, from the kept rotation turned; a turned map's is not
     turn = {"turned": False, "turn": Rotation.from_rotvec([0, 0, np.pi]).as_matrix(), "p2p": rough,
             "fmap": np.ones((40, 40), np.float32), "fmap_init": np.ones((30, 30), np.float32), "coverage": 1.0}

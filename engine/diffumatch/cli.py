@@ -32,6 +32,7 @@ ALIGN_OPTIONS = ("align_candidates", "align_full_candidates", "align_full_rival_
                  "align_turn_coverage_gap", "align_extremity_hold_margin", "align_extremity_hold_fit",
                  "align_turn_each", "align_turn_samples", "align_search", "align_search_deg", "align_search_samples",
                  "align_search_each", "align_rival_weight", "align_rival_margin", "align_rival_fit",
+                 "align_rival_blind_fit", "align_rival_blind_margin",
                  "align_wide_margin",
                  "align_fast_race", "align_race_draws", "align_race_mask", "align_polish",
                  "align_polish_full", "align_polish_full_min_deg", "align_proxy")
@@ -446,6 +447,12 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--align-rival-fit", type=float, default=None, metavar="F",
                         help="with a rival weight: only a rival whose searched map's extremity misfit is below F may "
                              "win (default %g)" % MatchSettings.align_rival_fit)
+        sp.add_argument("--align-rival-blind-fit", type=float, default=None, metavar="F",
+                        help="with a rival weight: where both searched maps' extremity misfits are at least F, the "
+                             "two race by coverage alone (default %g; 0: off)" % MatchSettings.align_rival_blind_fit)
+        sp.add_argument("--align-rival-blind-margin", type=float, default=None, metavar="M",
+                        help="there: the rival must cover more by more than M (default %g)"
+                             % MatchSettings.align_rival_blind_margin)
         sp.add_argument("--align-proxy", type=int, default=None, metavar="N",
                         help="fast modes with --align auto: run the alignment on coarse copies of at most N "
                              "vertices, then match the shapes once from its rotation (0: on the shapes; "

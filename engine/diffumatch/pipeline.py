@@ -151,6 +151,10 @@ class MatchSettings:
     align_rival_fit: float = 0.08  # with that weight: only a rival whose searched map's misfit is below this may win
     # (searched right maps of people: 0.06-0.08; on rotated SCAPE_a mesh055 -> mesh066 a swap at 0.150 beat a right
     # map at 0.208)
+    align_rival_blind_fit: float = 0.2  # with that weight: where both searched maps' misfits are at least this, the
+    # misfit tells nothing (quadrupeds' legs and tails: 0.09-3.3 for right and swapped maps alike; people's searched
+    # maps, right or swapped, all below it on the rotated sets) and the two race by coverage alone; 0: off
+    align_rival_blind_margin: float = 0.03  # there: the rival must cover more by more than this
     align_proxy: int = 0           # fast modes, > 0: the alignment (candidates, race, polish, turn checks, search)
     # runs on coarse copies of at most this many vertices (spectral.coarse_copy), and the shapes themselves get
     # one map, from the rotation it found (_align_on_proxies); 0: on the shapes themselves
@@ -730,6 +734,9 @@ def _race_rival(out: Correspondence, rival: tuple, run, source, target, settings
     coverage less ``settings.align_rival_weight`` times the extremity misfit
     (:func:`~diffumatch.align.map_extremity_misfit`) is higher by more than
     ``settings.align_rival_margin`` and the rival's misfit is below ``settings.align_rival_fit``.
+    Where both misfits are at least ``settings.align_rival_blind_fit`` (> 0), the misfit cannot
+    tell the two maps apart, and the rival wins where it covers more by more than
+    ``settings.align_rival_blind_margin``.
 
     Why both searched: a person's front/back swap is often a clean map from the start, while
     the right rotation's own map is rough where the poses differ, so judged as the race makes
@@ -747,11 +754,16 @@ def _race_rival(out: Correspondence, rival: tuple, run, source, target, settings
     w = settings.align_rival_weight
     kept_coverage, kept_extremity = map_coverage(source, out.p2p), map_extremity_misfit(source, target, out.p2p)
     coverage, extremity = map_coverage(source, result.p2p), map_extremity_misfit(source, target, result.p2p)
-    won = bool(coverage - w * extremity > kept_coverage - w * kept_extremity + settings.align_rival_margin
-               and extremity < settings.align_rival_fit)
+    blind = bool(settings.align_rival_blind_fit > 0
+                 and min(extremity, kept_extremity) >= settings.align_rival_blind_fit)
+    if blind:  # e.g. a cat's legs and tail: every map's misfit is large, right or swapped
+        won = bool(coverage > kept_coverage + settings.align_rival_blind_margin)
+    else:
+        won = bool(coverage - w * extremity > kept_coverage - w * kept_extremity + settings.align_rival_margin
+                   and extremity < settings.align_rival_fit)
     out.align_rival = {"from": label, "p2p": result.p2p, "coverage": coverage, "extremity": extremity,
                        "kept_coverage": kept_coverage, "kept_extremity": kept_extremity,
-                       "search_runs": len(result.align_search), "won": won}
+                       "search_runs": len(result.align_search), "blind": blind, "won": won}
     if won:
         _adopt(out, result, result.rotation)
     out.timings["align_rival"] = time.perf_counter() - t0

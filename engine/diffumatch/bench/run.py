@@ -258,6 +258,7 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
                        "align_search_kept": corr.align_search_kept} if corr.align_search else {}),
                    # the kept map's searched rival (at the race's size, before the final ZoomOut)
                    **({"align_rival": {"from": corr.align_rival["from"], "won": corr.align_rival["won"],
+                                       "blind": corr.align_rival["blind"],
                                        "search_runs": corr.align_rival["search_runs"],
                                        **{key: round(corr.align_rival[key], 4)
                                           for key in ("coverage", "extremity", "kept_coverage", "kept_extremity")},
@@ -354,6 +355,7 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
     if rivalled:  # pairs whose kept map raced a searched rival, and how often the rival won
         summary["align_rival_pairs"] = len(rivalled)
         summary["align_rival_won_pairs"] = int(sum(r["won"] for r in rivalled))
+        summary["align_rival_blind_pairs"] = int(sum(r.get("blind", False) for r in rivalled))
     proxied = [r["align_proxy"] for r in records if "align_proxy" in r]
     if proxied:  # the alignment ran on coarse copies: their sizes and what its stages did there
         summary["align_proxy_pairs"] = len(proxied)
