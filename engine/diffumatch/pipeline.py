@@ -152,9 +152,11 @@ class MatchSettings:
     # (searched right maps of people: 0.06-0.08; on rotated SCAPE_a mesh055 -> mesh066 a swap at 0.150 beat a right
     # map at 0.208)
     align_rival_blind_fit: float = 0.2  # with that weight: where both searched maps' misfits are at least this, the
-    # misfit tells nothing (quadrupeds' legs and tails: 0.09-3.3 for right and swapped maps alike; people's searched
-    # maps, right or swapped, all below it on the rotated sets) and the two race by coverage alone; 0: off
-    align_rival_blind_margin: float = 0.03  # there: the rival must cover more by more than this
+    # misfit tells nothing (quadrupeds' legs and tails: 0.09-3.3 for right and swapped maps alike) and the two race by
+    # coverage alone; 0: off
+    align_rival_blind_margin: float = 0.03  # there: the rival must cover more by more than this (rotated, all pairs:
+    # at 0.01 resolvent TOSCA_r cat6 -> cat4 would keep a failed rival, 0.020 ahead; people's blind rivals, at most
+    # 0.0005 ahead, are swaps)
     align_proxy: int = 0           # fast modes, > 0: the alignment (candidates, race, polish, turn checks, search)
     # runs on coarse copies of at most this many vertices (spectral.coarse_copy), and the shapes themselves get
     # one map, from the rotation it found (_align_on_proxies); 0: on the shapes themselves
