@@ -1302,6 +1302,42 @@ def test_the_fast_mode_races_the_kept_map_against_its_searched_rival(small_creat
         assert np.array_equal(on.p2p, off.p2p)
 
 
+def test_the_lean_pass_keeps_a_clear_first_map_and_otherwise_changes_nothing(small_creature):
+    from diffumatch.pipeline import MatchSettings, ini_zoomout, match
+
+    src, tgt, R = _rotated_elongated_pair(small_creature)
+    base = dict(align="auto", k_final=50, align_race_k=40, align_search=4, align_search_samples=0)
+    off = match(src, tgt, "ini-zoomout-resolvent", MatchSettings(**base))
+    assert off.align_lean == {} and "align_lean" not in off.timings
+    # a clear first map: kept, and nothing else of the alignment runs
+    kept = match(src, tgt, "ini-zoomout-resolvent", MatchSettings(**base, align_lean_gap=1e-6,
+                                                                   align_lean_distortion=10.0))
+    record = kept.align_lean
+    assert record["kept"] and len(record["turned_coverage"]) == 3 and "align_lean" in kept.timings
+    assert record["coverage"] > max(record["turned_coverage"]) + 1e-6
+    assert len(record["turned_extremity"]) == 3 and record["extremity"] < min(record["turned_extremity"])
+    assert kept.align_race == [] and kept.align_polish == [] and kept.align_search == [] and kept.align_rival == {}
+    assert _angle_deg(kept.rotation, R) < 12.0
+    # the kept map is the method's own map from that rotation, refined on to k_final
+    own = ini_zoomout(src, tgt, "resolvent", MatchSettings(**base), source_rotation=kept.rotation)
+    assert kept.mirror_fixed or np.array_equal(kept.p2p, own.p2p)
+    # a gap no map clears: the whole alignment runs, from the same first map, to the same answer
+    escalated = match(src, tgt, "ini-zoomout-resolvent", MatchSettings(**base, align_lean_gap=10.0,
+                                                                        align_lean_distortion=10.0))
+    assert not escalated.align_lean["kept"] and len(escalated.align_lean["turned_coverage"]) == 3
+    assert np.array_equal(escalated.p2p, off.p2p) and np.allclose(escalated.rotation, off.rotation)
+    assert [r["coverage"] for r in escalated.align_search] == [r["coverage"] for r in off.align_search]
+    # a distorted first map escalates without its turned maps
+    distorted = match(src, tgt, "ini-zoomout-resolvent", MatchSettings(**base, align_lean_gap=1e-6,
+                                                                        align_lean_distortion=0.0))
+    assert distorted.align_lean["turned_coverage"] == [] and not distorted.align_lean["kept"]
+    assert np.array_equal(distorted.p2p, off.p2p)
+    # refine starts from the orientation given: no lean pass
+    refined = match(src, tgt, "ini-zoomout-resolvent", MatchSettings(**{**base, "align": "refine"},
+                                                                      align_lean_gap=1e-6))
+    assert refined.align_lean == {}
+
+
 def test_the_full_modes_fast_alignment_has_its_own_candidates_and_rival(monkeypatch, small_creature):
     # the full mode's rows were measured with the plausible set and no rival: the fast modes' choice
     # of both does not reach its fast-mode alignment, nor its cheap score without probes

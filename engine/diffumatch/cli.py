@@ -32,7 +32,7 @@ ALIGN_OPTIONS = ("align_candidates", "align_full_candidates", "align_full_rival_
                  "align_turn_coverage_gap", "align_extremity_hold_margin", "align_extremity_hold_fit",
                  "align_turn_each", "align_turn_samples", "align_search", "align_search_deg", "align_search_samples",
                  "align_search_each", "align_rival_weight", "align_rival_margin", "align_rival_fit",
-                 "align_rival_blind_fit", "align_rival_blind_margin",
+                 "align_rival_blind_fit", "align_rival_blind_margin", "align_lean_gap", "align_lean_distortion",
                  "align_wide_margin",
                  "align_fast_race", "align_race_draws", "align_race_mask", "align_polish",
                  "align_polish_full", "align_polish_full_min_deg", "align_proxy")
@@ -453,6 +453,15 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--align-rival-blind-margin", type=float, default=None, metavar="M",
                         help="there: the rival must cover more by more than M (default %g)"
                              % MatchSettings.align_rival_blind_margin)
+        sp.add_argument("--align-lean-gap", type=float, default=None, metavar="G",
+                        help="fast modes with --align auto, > 0: keep the best candidate's first map, with no race, "
+                             "polish, turn check, search or rival, where it covers the source more than the map of "
+                             "each of its 180-degree turns by more than G, lands the extremities better than each and "
+                             "is not distorted (the lean pass; "
+                             "default %g: off)" % MatchSettings.align_lean_gap)
+        sp.add_argument("--align-lean-distortion", type=float, default=None, metavar="D",
+                        help="with a lean gap: the first map's distortion must be below D (default %g)"
+                             % MatchSettings.align_lean_distortion)
         sp.add_argument("--align-proxy", type=int, default=None, metavar="N",
                         help="fast modes with --align auto: run the alignment on coarse copies of at most N "
                              "vertices, then match the shapes once from its rotation (0: on the shapes; "

@@ -157,6 +157,14 @@ class MatchSettings:
     align_rival_blind_margin: float = 0.03  # there: the rival must cover more by more than this (rotated, all pairs:
     # at 0.01 resolvent TOSCA_r cat6 -> cat4 would keep a failed rival, 0.020 ahead; people's blind rivals, at most
     # 0.0005 ahead, are swaps)
+    align_lean_gap: float = 0.0    # fast modes with align "auto", > 0: the lean pass (_lean_check). The best
+    # candidate's first map is kept as it is, with no race, polish, turn check, search or rival, where it covers the
+    # source more than the map of each of its three 180-degree turns by more than this, lands the extremities better
+    # than each of them and its distortion is below align_lean_distortion; elsewhere the whole alignment runs. 0: off
+    # (the whole alignment always)
+    align_lean_distortion: float = 0.10  # with that gap: the first map's distortion must be below this; 0.10 rather
+    # than 0.15: rotated SCAPE_a first 24 / TOSCA_r first 40, 3.51 / 3.37 against 3.71 / 3.49 (the defaults 3.27 /
+    # 3.32; docs/BENCHMARKS.md, "The lean pass")
     align_proxy: int = 0           # fast modes, > 0: the alignment (candidates, race, polish, turn checks, search)
     # runs on coarse copies of at most this many vertices (spectral.coarse_copy), and the shapes themselves get
     # one map, from the rotation it found (_align_on_proxies); 0: on the shapes themselves
@@ -221,6 +229,11 @@ class Correspondence:
             race's size), its ``coverage`` and ``extremity`` misfit, the kept searched map's
             ``kept_coverage`` and ``kept_extremity``, its ``search_runs`` and whether it ``won``
             (``align_search`` stays the kept map's search).
+        align_lean: fast modes with ``MatchSettings.align_lean_gap`` > 0 and alignment "auto" (see
+            :func:`_lean_check`): the best candidate's first map's ``coverage``, ``distortion`` and
+            ``extremity`` misfit, the ``turned_coverage`` and ``turned_extremity`` of the maps from its
+            three 180-degree turns (empty where not needed), and whether that map was ``kept`` (then the
+            race, polish, turn checks, search and rival did not run).
         align_proxy: with ``MatchSettings.align_proxy`` (:func:`_align_on_proxies`): the coarse
             copies' ``verts`` (source, target), the coarse alignment's ``race_runs``,
             ``polish_runs`` and ``search_runs`` and whether its race, turn check and search
@@ -257,6 +270,7 @@ class Correspondence:
     align_search_kept: int = -1
     align_rival: dict = field(default_factory=dict)
     align_proxy: dict = field(default_factory=dict)
+    align_lean: dict = field(default_factory=dict)
     align_full_race: list = field(default_factory=list)
     align_full_race_winner: int = 0
     align_pool: dict = field(default_factory=dict)
@@ -771,6 +785,41 @@ def _race_rival(out: Correspondence, rival: tuple, run, source, target, settings
     out.timings["align_rival"] = time.perf_counter() - t0
 
 
+def _lean_check(first: Correspondence, alignment, run, source, target, settings: MatchSettings) -> dict:
+    """Whether the best candidate's first map ``first`` (at the race's size, from
+    ``alignment.rotation``) can be kept without the rest of the fast modes' alignment
+    (``MatchSettings.align_lean_gap``). It must cover the source (:func:`~diffumatch.align.map_coverage`)
+    more than each map from the rotation turned 180 degrees about one of the source's principal axes
+    (:func:`~diffumatch.align.self_turns`; ``run(R)`` makes the map from rotation R) by more than the
+    gap, be less distorted (``alignment.distortion``) than ``settings.align_lean_distortion``, and land
+    the target's extremities better (:func:`~diffumatch.align.map_extremity_misfit`) than each of those maps.
+
+    Why: the whole alignment makes some 45 maps a pair (race, polish, turn checks, search, rival), and
+    on most pairs the best candidate's first map is right already. Where it is a person's front/back
+    swap or an animal's head/tail swap, the map from its turn about the height axis is the right one,
+    and covers the source about as much or more, or, where the swap still covers more, lays the hands
+    and feet on their like better; where the rotation is tilted far off, its map is distorted
+    (docs/BENCHMARKS.md, "The lean pass"). Returns the record ``Correspondence.align_lean``.
+    """
+    from .align import map_coverage, map_extremity_misfit, self_turns
+
+    coverage = map_coverage(source, first.p2p)
+    distortion = float(alignment.distortion(first.p2p)) if alignment.distortion is not None else float("nan")
+    record = {"coverage": coverage, "distortion": distortion, "turned_coverage": [], "extremity": float("nan"),
+              "turned_extremity": [], "kept": False}
+    if not distortion < settings.align_lean_distortion:  # a distorted map escalates whatever its turns do
+        return record
+    turned = [run(alignment.rotation @ H).p2p for H, _ in self_turns(source)]
+    record["turned_coverage"] = [map_coverage(source, p2p) for p2p in turned]
+    if coverage > max(record["turned_coverage"]) + settings.align_lean_gap:
+        # and its extremities must land better than each turn's: a clean swap can cover more than its turns (rotated
+        # SCAPE_a mesh053 -> mesh066, by 0.069), but its turn about the height axis is the right map
+        record["extremity"] = map_extremity_misfit(source, target, first.p2p)
+        record["turned_extremity"] = [map_extremity_misfit(source, target, p2p) for p2p in turned]
+        record["kept"] = bool(record["extremity"] < min(record["turned_extremity"]))
+    return record
+
+
 def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignment, race_progress, progress,
                base: float, should_cancel) -> Correspondence:
     """The fast mode from the best of ``alignment.rotation`` and its runners-up
@@ -817,7 +866,10 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
     ``settings.align_search`` > 0 the kept rotation is then hill-climbed by the coverage of
     race-size maps (:func:`_search`), whose ZoomOuts run on ``settings.align_search_samples``
     target samples; a map the search keeps is refined on to ``k_final`` like the race's (under
-    another race mask, the method's own map comes from the search's rotation).
+    another race mask, the method's own map comes from the search's rotation). With
+    ``settings.align_lean_gap`` > 0 and alignment "auto", the best candidate's first map is judged
+    first (:func:`_lean_check`); where it passes, it is refined on to ``k_final`` and nothing else
+    runs, and elsewhere the race starts from that same first map.
     """
     from .align import (POLISH_CRITERIA, best_judged, map_judge, map_judges, maps_apart, overrule_pick,
                         race_runners_up)
@@ -847,7 +899,7 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
 
     def polished_run(k, R):
         """Candidate k's map from R, polished: the kept run's map, with its ``rotation``."""
-        out = run(k, 0, R)
+        out = first_runs.pop(k) if k in first_runs else run(k, 0, R)
         out.rotation = R
         if s.align_polish > 0:
             _polish(out, lambda j, Q: run(k, j, Q), source, target, s.align_polish,
@@ -878,7 +930,55 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
             return ini_zoomout(source, target, race_kind, search_settings, report, should_cancel, prior, R, A_t)
         return search_run
 
+    def finish(out):
+        """``out``, the kept map at the race's size, as the method's map at ``k_final``."""
+        if lean:
+            out.align_lean = {key: v for key, v in lean.items() if key != "seconds"}
+            out.timings["align_lean"] = lean["seconds"]
+        if race_kind != kind:
+            # the race only chose the rotation: the method's own map from there, whole; the
+            # winner's race map becomes part of the race's cost
+            def final_progress(stage, frac):
+                if progress:
+                    progress(stage, base + (1.0 - base) * (final_from + (1.0 - final_from) * frac))
+
+            final = ini_zoomout(source, target, kind, s, final_progress, should_cancel, prior, out.rotation, A_t)
+            out.p2p, out.fmap, out.fmap_init, out.method = final.p2p, final.fmap, final.fmap_init, final.method
+            out.timings["align_race"] = out.timings.get("align_race", 0.0) + sum(
+                out.timings[key] for key in ("descriptors", "solve", "zoomout"))
+            out.timings.update({key: final.timings[key] for key in ("descriptors", "solve", "zoomout")})
+        out.timings["descriptors"] += t_target
+        if race_kind == kind and race_settings.k_final < s.k_final:
+            t1 = time.perf_counter()
+
+            def zo_progress(i, n):
+                check_cancel(should_cancel)
+                if progress:
+                    progress("zoomout", base + (1.0 - base) * (final_from + (1.0 - final_from) * i / n))
+
+            C, p2p = refine_map(torch.as_tensor(out.fmap, device=s.device), source, target, s, zo_progress)
+            out.fmap, out.p2p = C.cpu().numpy(), p2p.cpu().numpy().astype(np.int64)
+            out.timings["zoomout"] += time.perf_counter() - t1
+        return out
+
     t0 = time.perf_counter()
+    first_runs, lean = {}, {}  # candidate -> its first run, made already by the lean pass; its record
+    if s.align_lean_gap > 0 and s.align == "auto":
+        def lean_run(i, R):  # the lean pass's four maps share the first run's part of the bar
+            slot = race_progress(0, 0)
+            return ini_zoomout(source, target, race_kind, race_settings,
+                               lambda stage, frac: slot("lean pass: " + stage, (i + frac) / 4), should_cancel,
+                               prior, R, A_t)
+
+        first = lean_run(0, alignment.rotation)
+        first.rotation = alignment.rotation
+        turned = iter(range(1, 4))
+        lean = _lean_check(first, alignment, lambda R: lean_run(next(turned), R), source, target, s)
+        lean["seconds"] = time.perf_counter() - t0 - sum(first.timings.values())  # the turned maps and judges
+        if lean["kept"]:
+            return finish(first)
+        first_runs[0] = first
+        t0 += lean["seconds"]  # the race's own time (below) leaves the lean pass's out
     race, winner = [], 0
     out = polished_run(0, alignment.rotation)
     turn_each = bool(s.align_turn_margin > 0 and s.align_turn_each and alignment.runners_up)
@@ -943,31 +1043,7 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
         _search(out, search_runner(0, 2 if rival else 1), source, s)
         if rival:
             _race_rival(out, rival, search_runner(1, 2), source, target, s)
-    if race_kind != kind:
-        # the race only chose the rotation: the method's own map from there, whole; the
-        # winner's race map becomes part of the race's cost
-        def final_progress(stage, frac):
-            if progress:
-                progress(stage, base + (1.0 - base) * (final_from + (1.0 - final_from) * frac))
-
-        final = ini_zoomout(source, target, kind, s, final_progress, should_cancel, prior, out.rotation, A_t)
-        out.p2p, out.fmap, out.fmap_init, out.method = final.p2p, final.fmap, final.fmap_init, final.method
-        out.timings["align_race"] = out.timings.get("align_race", 0.0) + sum(
-            out.timings[key] for key in ("descriptors", "solve", "zoomout"))
-        out.timings.update({key: final.timings[key] for key in ("descriptors", "solve", "zoomout")})
-    out.timings["descriptors"] += t_target
-    if race_kind == kind and race_settings.k_final < s.k_final:
-        t0 = time.perf_counter()
-
-        def zo_progress(i, n):
-            check_cancel(should_cancel)
-            if progress:
-                progress("zoomout", base + (1.0 - base) * (final_from + (1.0 - final_from) * i / n))
-
-        C, p2p = refine_map(torch.as_tensor(out.fmap, device=s.device), source, target, s, zo_progress)
-        out.fmap, out.p2p = C.cpu().numpy(), p2p.cpu().numpy().astype(np.int64)
-        out.timings["zoomout"] += time.perf_counter() - t0
-    return out
+    return finish(out)
 
 
 PROXY_SHARE = 0.8  # with coarse alignment: its share of the progress bar; the shapes' own map has the rest

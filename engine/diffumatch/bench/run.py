@@ -257,6 +257,12 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
                                          "error_x100": error_x100(r["p2p"])} for r in corr.align_search],
                        "align_search_kept": corr.align_search_kept} if corr.align_search else {}),
                    # the kept map's searched rival (at the race's size, before the final ZoomOut)
+                   **({"align_lean": {"kept": corr.align_lean["kept"],
+                                      **{key: _rounded_or_none(corr.align_lean[key])
+                                         for key in ("coverage", "distortion", "extremity")},
+                                      **{key: [round(c, 4) for c in corr.align_lean[key]]
+                                         for key in ("turned_coverage", "turned_extremity")}}}
+                      if corr.align_lean else {}),
                    **({"align_rival": {"from": corr.align_rival["from"], "won": corr.align_rival["won"],
                                        "blind": corr.align_rival["blind"],
                                        "search_runs": corr.align_rival["search_runs"],
@@ -356,6 +362,10 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
         summary["align_rival_pairs"] = len(rivalled)
         summary["align_rival_won_pairs"] = int(sum(r["won"] for r in rivalled))
         summary["align_rival_blind_pairs"] = int(sum(r.get("blind", False) for r in rivalled))
+    leaned = [r["align_lean"] for r in records if "align_lean" in r]
+    if leaned:  # pairs the lean pass checked, and on how many it kept the first map
+        summary["align_lean_pairs"] = len(leaned)
+        summary["align_lean_kept_pairs"] = int(sum(r["kept"] for r in leaned))
     proxied = [r["align_proxy"] for r in records if "align_proxy" in r]
     if proxied:  # the alignment ran on coarse copies: their sizes and what its stages did there
         summary["align_proxy_pairs"] = len(proxied)
