@@ -161,7 +161,8 @@ class MatchSettings:
     # candidate's first map is kept as it is, with no race, polish, turn check, search or rival, where it covers the
     # source more than the map of each of its three 180-degree turns by more than this, lands the extremities better
     # than each of them and its distortion is below align_lean_distortion; elsewhere the whole alignment runs. 0: off
-    # (the whole alignment always)
+    # (the whole alignment always), the default: fitted to the first 40 rotated pairs of each set, it kept 5 failed
+    # first maps on rotated SCAPE_a pairs 41-164 (6.39 on the first 164 against 5.98 for the defaults on all 190)
     align_lean_distortion: float = 0.10  # with that gap: the first map's distortion must be below this; 0.10 rather
     # than 0.15: rotated SCAPE_a first 24 / TOSCA_r first 40, 3.51 / 3.37 against 3.71 / 3.49 (the defaults 3.27 /
     # 3.32; docs/BENCHMARKS.md, "The lean pass")
@@ -790,8 +791,8 @@ def _lean_check(first: Correspondence, alignment, run, source, target, settings:
     ``alignment.rotation``) can be kept without the rest of the fast modes' alignment
     (``MatchSettings.align_lean_gap``). It must cover the source (:func:`~diffumatch.align.map_coverage`)
     more than each map from the rotation turned 180 degrees about one of the source's principal axes
-    (:func:`~diffumatch.align.self_turns`; ``run(R)`` makes the map from rotation R) by more than the
-    gap, be less distorted (``alignment.distortion``) than ``settings.align_lean_distortion``, and land
+    (:func:`~diffumatch.align.self_turns`; ``run(i, R)`` makes turn i's map, i = 1, 2, 3, from rotation
+    R) by more than the gap, be less distorted (``alignment.distortion``) than ``settings.align_lean_distortion``, and land
     the target's extremities better (:func:`~diffumatch.align.map_extremity_misfit`) than each of those maps.
 
     Why: the whole alignment makes some 45 maps a pair (race, polish, turn checks, search, rival), and
@@ -809,7 +810,7 @@ def _lean_check(first: Correspondence, alignment, run, source, target, settings:
               "turned_extremity": [], "kept": False}
     if not distortion < settings.align_lean_distortion:  # a distorted map escalates whatever its turns do
         return record
-    turned = [run(alignment.rotation @ H).p2p for H, _ in self_turns(source)]
+    turned = [run(i, alignment.rotation @ H).p2p for i, (H, _) in enumerate(self_turns(source), 1)]
     record["turned_coverage"] = [map_coverage(source, p2p) for p2p in turned]
     if coverage > max(record["turned_coverage"]) + settings.align_lean_gap:
         # and its extremities must land better than each turn's: a clean swap can cover more than its turns (rotated
@@ -972,8 +973,7 @@ def _race_fast(source, target, kind: str, settings: MatchSettings, prior, alignm
 
         first = lean_run(0, alignment.rotation)
         first.rotation = alignment.rotation
-        turned = iter(range(1, 4))
-        lean = _lean_check(first, alignment, lambda R: lean_run(next(turned), R), source, target, s)
+        lean = _lean_check(first, alignment, lean_run, source, target, s)
         lean["seconds"] = time.perf_counter() - t0 - sum(first.timings.values())  # the turned maps and judges
         if lean["kept"]:
             return finish(first)

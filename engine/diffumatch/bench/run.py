@@ -256,13 +256,14 @@ def run_benchmark(data_dir: str, method: str, out_dir: str, protocol: str | None
                    **({"align_search": [{"coverage": round(r["coverage"], 4), "degrees": r["degrees"],
                                          "error_x100": error_x100(r["p2p"])} for r in corr.align_search],
                        "align_search_kept": corr.align_search_kept} if corr.align_search else {}),
-                   # the kept map's searched rival (at the race's size, before the final ZoomOut)
+                   # the lean pass: the first map's judges and its turned maps', and whether it was kept
                    **({"align_lean": {"kept": corr.align_lean["kept"],
                                       **{key: _rounded_or_none(corr.align_lean[key])
                                          for key in ("coverage", "distortion", "extremity")},
                                       **{key: [round(c, 4) for c in corr.align_lean[key]]
                                          for key in ("turned_coverage", "turned_extremity")}}}
                       if corr.align_lean else {}),
+                   # the kept map's searched rival (at the race's size, before the final ZoomOut)
                    **({"align_rival": {"from": corr.align_rival["from"], "won": corr.align_rival["won"],
                                        "blind": corr.align_rival["blind"],
                                        "search_runs": corr.align_rival["search_runs"],
