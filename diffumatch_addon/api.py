@@ -17,7 +17,7 @@ class DiffuMatchError(RuntimeError):
 def match(source, target, *, mode: str = "fast", uv=True, color=False, vertex_groups: bool = False,
           arap: bool = False, arap_iterations: int = 20, iterations: int = 50, align: str = "auto", seed: int = 0,
           device: str = "DEFAULT", method: str = "", prior: str = "people-animals",
-          align_full: str = "pooled") -> list[str]:
+          align_full: str = "fast") -> list[str]:
     """Match ``source`` to ``target`` (objects or names) and write the results onto ``target``.
 
     Args:
@@ -29,10 +29,10 @@ def match(source, target, *, mode: str = "fast", uv=True, color=False, vertex_gr
         iterations: optimisation steps of the full mode.
         align: "auto" (estimate a rigid rotation of the source first), "refine" (only refine the
             objects' world orientation by small turns) or "none".
-        align_full: how "auto" aligns in the full mode: "pooled" (the default: both of the
-            others; where they disagree, a whole run from each rotation, the one that reaches
-            more of the source kept), "probes" (trial runs of the optimiser) or "fast" (the
-            learned-mask fast mode's alignment, then one optimisation; quicker).
+        align_full: how "auto" aligns in the full mode: "fast" (the default: the learned-mask
+            fast mode's alignment, then one optimisation), "probes" (trial runs of the
+            optimiser) or "pooled" (both; where they disagree, a whole run from each rotation,
+            the one that reaches more of the source kept; about twice as slow).
         prior: the learned prior of the "learned" and "full" modes: "people-animals" (default) or "people".
     Returns:
         What was created (e.g. ``["UV map 'DiffuMatch_UV'"]``).

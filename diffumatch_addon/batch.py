@@ -37,10 +37,10 @@ def parse(argv):
     p.add_argument("--align", default="auto", choices=["auto", "refine", "none"],
                    help="rigid pre-alignment of the source (default auto; refine: only small turns of the "
                         "objects' world orientation)")
-    p.add_argument("--align-full", default="pooled", choices=["pooled", "probes", "fast"],
-                   help="how --align auto aligns in --mode full: both of the others, their rotations raced "
-                        "(pooled, the default), trial runs of the optimiser (probes), or the learned fast mode's "
-                        "alignment, then one optimisation (fast, quicker)")
+    p.add_argument("--align-full", default="fast", choices=["fast", "probes", "pooled"],
+                   help="how --align auto aligns in --mode full: the learned fast mode's alignment, then one "
+                        "optimisation (fast, the default), trial runs of the optimiser (probes), or both, their "
+                        "rotations raced (pooled, about twice as slow)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="DEFAULT", choices=["DEFAULT", "cpu", "cuda", "mps"])
     p.add_argument("--engine-python", help="the engine's interpreter (default: preferences / auto-detect)")

@@ -261,17 +261,17 @@ def _settings_props() -> dict:
                                     "front to back"),
                ("NONE", "None", "Trust the objects' world orientation")])
     ann["align_full"] = bpy.props.EnumProperty(
-        name="Full-Mode Alignment", default="POOLED",
+        name="Full-Mode Alignment", default="FAST",
         description="How Auto alignment picks the rotation in Full mode",
         items=[("PROBES", "Trial Runs", "Short trial runs of the optimiser from each likely rotation, the close "
                                         "ones run to the end: about 3x one match"),
                ("FAST", "Fast Mode's", "The Learned Mask mode's alignment, then one optimisation from its "
-                                       "rotation: about 1.3-1.5x one match, a little less accurate on most "
-                                       "shapes, more on people in unrelated orientations"),
+                                       "rotation: about 1.6x one match; of the three the best on the rotated "
+                                       "SCAPE people in unrelated poses, a little behind Both on FAUST and TOSCA"),
                ("POOLED", "Both", "The trial runs, then the Learned Mask mode's alignment; where the two "
                                   "disagree, its rotation is run to the end too and the match that reaches more "
-                                  "of the source is kept: about 3-3.2x one match, the most accurate of the "
-                                  "three on the rotated FAUST and TOSCA pairs measured")])
+                                  "of the source is kept: about 3x one match, the most accurate of the three "
+                                  "on the rotated FAUST and TOSCA pairs measured")])
     ann["prior"] = bpy.props.EnumProperty(name="Learned Prior", items=PRIORS, default="people-animals",
                                           description="The learned prior of the Learned Mask and Full modes")
     ann["seed"] = bpy.props.IntProperty(name="Seed", default=0, min=0, description="Seed of the random features")

@@ -289,14 +289,17 @@ def test_full_mode_aligned_by_the_fast_mode_runs_the_optimiser_once_from_its_rot
 
     src, tgt, R = _rotated_elongated_pair(small_creature)
     zs = ZeroShotSettings(iterations=2, net=FeatureNetSettings(k_eig=60))
-    settings = MatchSettings(zero_shot=zs, align="auto", align_full="fast", align_search=2)
+    # the fast modes' own candidates and rival set apart from the full mode's (by default the same)
+    settings = MatchSettings(zero_shot=zs, align="auto", align_full="fast", align_search=2,
+                             align_candidates="plausible", align_rival_weight=0.0)
     stages = []
     out = match(src, tgt, "diffumatch", settings, progress=lambda s, fr: stages.append((s, fr)))
     # the rotation is the fast mode's alignment's (with the full mode's own candidate set and rival
     # weight, not the fast modes'), whose records it keeps
     fast = match(src, tgt, FAST_ALIGN_METHOD, MatchSettings(zero_shot=zs, align="auto", align_search=2,
-                                                            mirror_check=False, align_candidates="plausible",
-                                                            align_rival_weight=0.0))
+                                                            mirror_check=False,
+                                                            align_candidates=settings.align_full_candidates,
+                                                            align_rival_weight=settings.align_full_rival_weight))
     assert np.allclose(out.rotation, fast.rotation)
     assert _angle_deg(out.rotation, R) < 30.0
     assert len(out.align_race) == len(fast.align_race) > 0 and out.align_race_winner == fast.align_race_winner
@@ -1338,9 +1341,10 @@ def test_the_lean_pass_keeps_a_clear_first_map_and_otherwise_changes_nothing(sma
     assert refined.align_lean == {}
 
 
-def test_the_full_modes_fast_alignment_has_its_own_candidates_and_rival(monkeypatch, small_creature):
-    # the full mode's rows were measured with the plausible set and no rival: the fast modes' choice
-    # of both does not reach its fast-mode alignment, nor its cheap score without probes
+def test_the_full_modes_fast_alignment_takes_its_own_candidates_and_rival(monkeypatch, small_creature):
+    # the full mode's candidates and rival are its own settings (by default the fast modes' wide set and
+    # rival; its rows before 2026-12-25 used the plausible set and none): the fast modes' choice of
+    # both reaches neither its fast-mode alignment nor its cheap score without probes
     import diffumatch.align as align
     import diffumatch.pipeline as pipeline
 
@@ -1353,21 +1357,22 @@ def test_the_full_modes_fast_alignment_has_its_own_candidates_and_rival(monkeypa
     monkeypatch.setattr(align, "estimate_rotation", ranked)
     src, tgt, _ = _rotated_elongated_pair(small_creature)
     for method, settings, expected in (
-            ("diffumatch", pipeline.MatchSettings(align="auto", align_probe_steps=0), "plausible"),
-            ("diffumatch", pipeline.MatchSettings(align="auto", align_probe_steps=0, align_full_candidates="wide"),
+            ("diffumatch", pipeline.MatchSettings(align="auto", align_probe_steps=0, align_candidates="plausible"),
              "wide"),
-            ("ini-zoomout-resolvent", pipeline.MatchSettings(align="auto"), "wide")):
+            ("diffumatch", pipeline.MatchSettings(align="auto", align_probe_steps=0, align_full_candidates="plausible"),
+             "plausible"),
+            ("ini-zoomout-resolvent", pipeline.MatchSettings(align="auto", align_full_candidates="plausible"), "wide")):
         with pytest.raises(Ranked, match=expected):
             pipeline.match(src, tgt, method, settings)
 
     seen = {}
     monkeypatch.setattr(pipeline, "match", lambda source, target, method, settings, *rest: seen.setdefault(
         "settings", settings))
-    fast = pipeline.MatchSettings(align_candidates="wide", align_rival_weight=3.0)
+    fast = pipeline.MatchSettings(align_candidates="plausible", align_rival_weight=0.0)
     pipeline._align_by_fast_mode(None, None, fast, None, None, None)
-    assert seen["settings"].align_candidates == "plausible" and seen["settings"].align_rival_weight == 0.0
+    assert seen["settings"].align_candidates == "wide" and seen["settings"].align_rival_weight == 3.0
     assert not seen["settings"].mirror_check
     seen.clear()
-    pipeline._align_by_fast_mode(None, None, pipeline.MatchSettings(align_full_candidates="wide",
+    pipeline._align_by_fast_mode(None, None, pipeline.MatchSettings(align_full_candidates="plausible",
                                                                     align_full_rival_weight=2.0), None, None, None)
-    assert seen["settings"].align_candidates == "wide" and seen["settings"].align_rival_weight == 2.0
+    assert seen["settings"].align_candidates == "plausible" and seen["settings"].align_rival_weight == 2.0

@@ -211,8 +211,8 @@ def test_service_full_mode_aligns_by_probe_runs_when_asked(tmp_path):
     assert r.returncode == 2 and "align" in lines[-1]["error"] and lines[-1]["kind"] == "bad_input"
 
 
-def test_service_full_mode_aligns_by_the_fast_mode_when_asked(tmp_path):
-    stages = _aligned_full_mode_stages(tmp_path, "fast")
+def test_service_full_mode_aligns_by_the_fast_mode_by_default(tmp_path):
+    stages = _aligned_full_mode_stages(tmp_path, "")  # "": the job leaves it to the engine's default
     assert any(s.startswith("Matching: aligning by the fast mode") for s in stages)
     assert not any(s.startswith("Matching: aligning, candidate") for s in stages)  # no trial runs
     job, _, _ = write_job(str(tmp_path), mode="full", align="auto", align_full="quick")
@@ -220,8 +220,8 @@ def test_service_full_mode_aligns_by_the_fast_mode_when_asked(tmp_path):
     assert r.returncode == 2 and "align_full" in lines[-1]["error"] and lines[-1]["kind"] == "bad_input"
 
 
-def test_service_full_mode_pools_both_alignments_by_default(tmp_path):
-    stages = _aligned_full_mode_stages(tmp_path, "")  # "": the job leaves it to the engine's default
+def test_service_full_mode_pools_both_alignments_when_asked(tmp_path):
+    stages = _aligned_full_mode_stages(tmp_path, "pooled")
     trials = [k for k, s in enumerate(stages) if s.startswith("Matching: aligning, candidate")]
     by_fast = [k for k, s in enumerate(stages) if s.startswith("Matching: aligning by the fast mode")]
     assert trials and by_fast and max(trials) < min(by_fast)  # the trial runs, then the fast mode's alignment

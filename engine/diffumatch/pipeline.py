@@ -57,13 +57,14 @@ class MatchSettings:
     align: str = "none"            # "auto": estimate a rigid source rotation first (align.py); "refine": keep the
     # source's orientation as given (or the caller's source_rotation) and only refine it: the polish refits and
     # the search's small turns, no principal-axis candidates and no 180-degree turn checks (ALIGN_MODES)
-    align_full: str = "pooled"     # full mode with align "auto": "probes" chooses the rotation by probe runs of the
+    align_full: str = "fast"       # full mode with align "auto": "probes" chooses the rotation by probe runs of the
     # optimiser and races whole runs; "fast" takes the whole alignment of the fast mode (learned mask) and runs the
     # optimiser once from its rotation (_align_by_fast_mode; FULL_ALIGNMENTS); "pooled" runs both: the probes, then
     # the fast mode's alignment, whose rotation joins the probes' race of whole runs where it is over
-    # align_full_pool_deg from every rotation raced (_pool_fast_rotation). "pooled", the default: rotated TOSCA_r and
-    # FAUST_r, first 40, 3.02 and 1.60 against 3.75 and 1.61 for the probes (docs/BENCHMARKS.md, "Both alignments
-    # pooled")
+    # align_full_pool_deg from every rotation raced (_pool_fast_rotation). "fast", the default, with the fast modes'
+    # wide candidates and rival: rotated SCAPE_a / TOSCA_r / FAUST_r, first 40, 4.54 / 3.31 / 1.69 against 5.53 /
+    # 3.02 / 1.60 pooled, at 1.6x the time of a match without alignment against 3.1x (quiet FAUST_r timing;
+    # docs/BENCHMARKS.md, "The full mode's default alignment: the fast mode's")
     align_full_pool_deg: float = 30.0  # with align_full "pooled": how far the fast mode's rotation must be from each
     # of the probes' raced rotations to get a whole run of its own
     align_full_extremity_margin: float = 0.02  # full mode, > 0: the race of whole runs keeps its pick by
@@ -81,10 +82,10 @@ class MatchSettings:
     # align.wide_rotations). "wide", with the rival and the wide margin, the default: rotated, all pairs, SCAPE_a /
     # FAUST_r / TOSCA_r 5.98 / 2.27 / 3.51 against 7.63 / 2.28 / 3.81 for the plausible set with neither
     # (docs/BENCHMARKS.md, "Holding a near tie for the plausible candidates")
-    align_full_candidates: str = "plausible"  # the full mode's fast-mode alignment (align_full "fast", "pooled"),
-    # and its cheap score without probes: its align_candidates; apart, because the full mode's rows were measured
-    # with the plausible set only
-    align_full_rival_weight: float = 0.0  # the same for its align_rival_weight
+    align_full_candidates: str = "wide"  # the full mode's fast-mode alignment (align_full "fast", "pooled"),
+    # and its cheap score without probes: its align_candidates, the fast modes' own by default; apart, because the
+    # full mode's rows before 2026-12-25 were measured with the plausible set (pass "plausible" to repeat them)
+    align_full_rival_weight: float = 3.0  # the same for its align_rival_weight (those rows: 0, no rival)
     align_probe_steps: int = 10    # full mode: choose the rotation by short runs of this many steps (0: cheap score)
     align_race_ratio: float = 2.0  # full mode: also run to the end the candidate whose probe came this close (0: off);
     # 2 rather than 1.5: rotated FAUST_r, first 40, 2.57 against 3.81 (docs/BENCHMARKS.md, alignment)

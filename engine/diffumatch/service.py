@@ -18,7 +18,7 @@ Job file (JSON; paths relative to the job file's folder)::
                                           # pipeline.ALIGN_MODES)
      "align_full": "probes" | "fast" | "pooled",  # full mode with align "auto": trial runs of the
                                           # optimiser, the fast mode's alignment then one run, or both with
-                                          # their rotations raced (optional, default pooled;
+                                          # their rotations raced (optional, default fast;
                                           # pipeline.FULL_ALIGNMENTS)
      "mirror_check": true,                # replace a mirrored map (optional, default true)
      "prior": "people-animals",           # a shipped prior's name (optional, default
