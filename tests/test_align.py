@@ -340,6 +340,34 @@ def test_full_mode_aligned_by_the_fast_mode_races_whole_runs_from_close_rivals(s
     assert np.array_equal(again.p2p, out.p2p)
 
 
+def test_full_mode_refit_starts_the_optimiser_from_a_rigid_fit_through_the_fast_map(monkeypatch, small_creature):
+    from dataclasses import replace
+
+    import diffumatch.pipeline as pipeline
+    from diffumatch.align import axis_turn, robust_rotation
+    from diffumatch.diffusionnet import FeatureNetSettings
+    from diffumatch.pipeline import FAST_ALIGN_METHOD, MatchSettings, match
+    from diffumatch.zeroshot import ZeroShotSettings
+
+    src, tgt, R = _rotated_elongated_pair(small_creature)
+    zs = ZeroShotSettings(iterations=2, net=FeatureNetSettings(k_eig=60))
+    base = dict(zero_shot=zs, align="auto", align_full="fast", align_full_race_gap=0.0)
+    fast = match(src, tgt, FAST_ALIGN_METHOD, MatchSettings(zero_shot=zs, align="auto", align_search=2,
+                                                            mirror_check=False))
+    # the fast alignment's rotation left 15 degrees off the rotation its (right) map came from, as its
+    # search by coverage can leave it
+    tilted = replace(fast, rotation=axis_turn(np.array([1.0, 0.0, 0.0]), 15.0) @ fast.rotation)
+    monkeypatch.setattr(pipeline, "_align_by_fast_mode", lambda *args, **kwargs: tilted)
+    fit = robust_rotation(src.verts[fast.p2p], tgt.verts, tgt.mass)
+    assert _angle_deg(fit, tilted.rotation) > 10.0 and _angle_deg(fit, R) < _angle_deg(tilted.rotation, R)
+    out = match(src, tgt, "diffumatch", MatchSettings(**base, align_full_refit=True))
+    assert np.allclose(out.rotation, fit)
+    again = match(src, tgt, "diffumatch", MatchSettings(zero_shot=zs), source_rotation=fit)
+    assert np.array_equal(again.p2p, out.p2p)
+    plain = match(src, tgt, "diffumatch", MatchSettings(**base))  # off: the fast alignment's own rotation
+    assert np.allclose(plain.rotation, tilted.rotation)
+
+
 def test_pooled_full_mode_alignment_races_the_fast_modes_rotation_against_the_probes(small_creature):
     from diffumatch.diffusionnet import FeatureNetSettings
     from diffumatch.pipeline import FAST_ALIGN_METHOD, POOL_PROBE_SHARE, MatchSettings, match

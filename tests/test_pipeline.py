@@ -184,12 +184,13 @@ def test_search_options_reach_the_settings():
                                       "--align-turn-each", "0", "--align-race-by", "distortion",
                                       "--align-race-samples", "1500", "--align-rival-blind-fit", "0",
                                       "--align-rival-blind-margin", "0.05", "--align-lean-gap", "0.06",
-                                      "--align-lean-distortion", "0.2"])
+                                      "--align-lean-distortion", "0.2", "--align-full-refit", "1"])
     s = _settings(args)
     assert (s.align_search, s.align_search_deg, s.align_search_samples) == (6, (30.0, 15.0), 0)
     assert (s.align_rival_blind_fit, s.align_rival_blind_margin) == (0.0, 0.05)
     assert (s.align_lean_gap, s.align_lean_distortion) == (0.06, 0.2)
     assert s.align_turn_each is False and s.align_race_by == "distortion" and s.align_race_samples == 1500
+    assert s.align_full_refit is True
     untouched = _settings(build_parser().parse_args(["match", "a.off", "b.off", "-o", "m.npz"]))
     assert untouched == MatchSettings(align=untouched.align)  # no option given: the settings' defaults
     for bad in ("20,x", "0,10", ""):

@@ -25,7 +25,7 @@ def _degrees_list(text: str) -> tuple:
 
 # the --align-* options, as settings names
 ALIGN_OPTIONS = ("align_candidates", "align_full_candidates", "align_full_rival_weight", "align_full",
-                 "align_full_extremity_margin", "align_full_race_gap",
+                 "align_full_refit", "align_full_extremity_margin", "align_full_race_gap",
                  "align_full_pool_deg", "align_race_ratio", "align_race_by", "align_fast_race_by",
                  "align_race_mixing_margin", "align_race_mixing_step", "align_race_mixing_apart",
                  "align_race_extremity_margin", "align_race_extremity_fit", "align_race_samples", "align_turn_margin",
@@ -416,6 +416,9 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--align-full-candidates", default=None, choices=["plausible", "wide"],
                         help="the full mode's fast-mode alignment: its --align-candidates (default %s)"
                              % MatchSettings.align_full_candidates)
+        sp.add_argument("--align-full-refit", type=int, default=None, choices=[0, 1],
+                        help="with --align-full fast, 1: the optimiser starts from the kept rotation refitted "
+                             "rigidly through the fast mode's final map (default %d)" % MatchSettings.align_full_refit)
         sp.add_argument("--align-full-rival-weight", type=float, default=None, metavar="W",
                         help="the full mode's fast-mode alignment: its --align-rival-weight (default %g)"
                              % MatchSettings.align_full_rival_weight)

@@ -82,6 +82,12 @@ class MatchSettings:
     # align.wide_rotations). "wide", with the rival and the wide margin, the default: rotated, all pairs, SCAPE_a /
     # FAUST_r / TOSCA_r 5.98 / 2.27 / 3.51 against 7.63 / 2.28 / 3.81 for the plausible set with neither
     # (docs/BENCHMARKS.md, "Holding a near tie for the plausible candidates")
+    align_full_refit: bool = False  # with align_full "fast": the optimiser starts from the kept rotation refitted
+    # through the fast mode's final map (align.robust_rotation), not from the rotation itself. The fast alignment's
+    # search turns the source to where the random network's map covers most, a median 20 degrees from the
+    # landmarks' rigid fit on rotated SCAPE_a, and the full mode is sensitive to such a tilt. Rotated, first 40:
+    # FAUST_r 1.56 against 1.69, SCAPE_a 4.61 against 4.54 (a right map's fit can be farther off); off until
+    # TOSCA_r is measured (docs/BENCHMARKS.md, "Refitting the fast alignment's rotation through its final map")
     align_full_candidates: str = "wide"  # the full mode's fast-mode alignment (align_full "fast", "pooled"),
     # and its cheap score without probes: its align_candidates, the fast modes' own by default; apart, because the
     # full mode's rows before 2026-12-25 were measured with the plausible set (pass "plausible" to repeat them)
@@ -1216,6 +1222,10 @@ def match(source: PreparedShape, target: PreparedShape, method: str = "ini-zoomo
             t1 = time.perf_counter()
             by_fast = _align_by_fast_mode(source, target, settings, prior, progress, should_cancel)
             rotation, rivals = by_fast.rotation, _fast_rivals(by_fast, source, target, settings)
+            if settings.align_full_refit:  # a rigid fit through the fast mode's map at k_final
+                from .align import robust_rotation
+
+                rotation = robust_rotation(source.verts[by_fast.p2p], target.verts, target.mass)
             if rivals:  # whole runs race; the fast mode has refitted every rotation, so no full-mode polish
                 from .align import Alignment, MapDistortion
 
