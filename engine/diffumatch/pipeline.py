@@ -86,8 +86,9 @@ class MatchSettings:
     # through the fast mode's final map (align.robust_rotation), not from the rotation itself. The fast alignment's
     # search turns the source to where the random network's map covers most, a median 20 degrees from the
     # landmarks' rigid fit on rotated SCAPE_a, and the full mode is sensitive to such a tilt. Rotated, first 40:
-    # FAUST_r 1.56 against 1.69, SCAPE_a 4.61 against 4.54 (a right map's fit can be farther off); off until
-    # TOSCA_r is measured (docs/BENCHMARKS.md, "Refitting the fast alignment's rotation through its final map")
+    # FAUST_r 1.56 against 1.69, TOSCA_r 3.23 against 3.31, SCAPE_a 4.61 against 4.54 (a right map's fit can be
+    # farther off); measured at the end of a session and not yet the default (docs/BENCHMARKS.md, "Refitting the
+    # fast alignment's rotation through its final map")
     align_full_candidates: str = "wide"  # the full mode's fast-mode alignment (align_full "fast", "pooled"),
     # and its cheap score without probes: its align_candidates, the fast modes' own by default; apart, because the
     # full mode's rows before 2026-12-25 were measured with the plausible set (pass "plausible" to repeat them)
